@@ -989,6 +989,34 @@ def fit_links(
             C = np.vstack([C[body], base_m + np.outer(np.linspace(0.0, Lm, n_m), v_m)])
     if cfg.base == "known":
         C[0] = o
+    return linkfit_from_centreline(C, cfg, T, bandwidth_m=h)
+
+
+def linkfit_from_centreline(
+    centerline_world: np.ndarray,
+    config: FittingConfig | None = None,
+    T_world_base: np.ndarray | None = None,
+    *,
+    bandwidth_m: float | None = None,
+) -> LinkFit:
+    """The rigid-link chain of a centreline (K, 3) world m, base first: joints at equal arc
+    length (``config.n_links`` or automatic), the chain's residual, curvature breaks.
+
+    ``bandwidth_m``: the smoothing half-width the centreline was made with (sets the shortest
+    piece of constant curvature the break detector accepts); default ``config.bandwidth_m``.
+    Raises ValueError on a centreline that is not finite or has repeated points.
+    """
+    cfg = config or FittingConfig()
+    T = _check_T(T_world_base)
+    C = np.asarray(centerline_world, dtype=np.float64)
+    if C.ndim != 2 or C.shape[1] != 3 or C.shape[0] < 4 or not np.all(np.isfinite(C)):
+        raise ValueError(f"centerline_world must be finite with shape (K >= 4, 3); got {C.shape}")
+    h = cfg.bandwidth_m if bandwidth_m is None else float(bandwidth_m)
+    step = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    if np.any(step <= 1e-12):  # a spline needs increasing arc length
+        C = np.vstack([C[:1], C[1:][step > 1e-12]])
+        if C.shape[0] < 4:
+            raise ValueError("centerline_world: fewer than 4 distinct points")
     u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     spline = CubicSpline(u, C, axis=0)
     S = float(u[-1])
