@@ -204,7 +204,10 @@ def _densify(
 
 
 def _project(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangents: np.ndarray):
-    """Arc-length coordinate, distance to the curve and nearest sample of every point."""
+    """Arc-length coordinate, distance to the curve and nearest sample of every point.
+
+    NumPy/SciPy reference of :func:`_project_nb`, which :func:`fit_links` runs.
+    """
     _, j = cKDTree(samples).query(P)
     r = P - samples[j]
     a = np.einsum("ij,ij->i", r, tangents[j])
@@ -835,7 +838,7 @@ def fit_links(
     ext = cfg.end_margin_m + cfg.end_window_m
     samples, s_smp, tng = _densify(chain, cfg.centreline_step_m / 4, ext)
     keep = np.ones(P.shape[0], dtype=bool)
-    s, d, _ = _project(P, samples, s_smp, tng)
+    s, d, _ = _project_nb(P, samples, s_smp, tng)
     # 3. Centreline: arc-length coordinates, local quadratic regression, trimming; twice.
     for _ in range(2):
         sk = np.sort(s[keep])
@@ -850,7 +853,7 @@ def fit_links(
             s[keep], P[keep], lo, hi, cfg.centreline_step_m, cfg.bandwidth_m
         )
         samples, s_smp, tng = _samples(knots, C, D, cfg.centreline_step_m / 2, ext)
-        s, d, _j = _project(P, samples, s_smp, tng)
+        s, d, _j = _project_nb(P, samples, s_smp, tng)
         # trim against the local median distance (a tube's points sit within ~1.4 x median)
         g = np.clip(np.searchsorted(knots, s), 0, knots.size - 1)
         med = np.zeros(knots.size)
@@ -889,7 +892,7 @@ def fit_links(
     s0 = _ramp_end(s_sorted, margin, window, low=True)
     s1 = _ramp_end(s_sorted, margin, window, low=False)
     if cfg.base == "known":
-        s0 = float(_project(o[None], samples, s_smp, tng)[0][0])
+        s0 = float(_project_nb(o[None], samples, s_smp, tng)[0][0])
     if s1 - s0 <= 2 * cfg.centreline_step_m:
         raise ValueError(f"the cloud is only {1e3 * (s1 - s0):.2f} mm long along its centreline")
     if catheter is not None:
@@ -1315,3 +1318,64 @@ def _nb_circle_gauss_newton(x, y, cx, cy, r):
         if np.abs(step).max() < 1e-9 * max(abs(r), 1e-300):
             break
     return cx, cy, r
+
+
+@njit(cache=True)
+def _project_nb(P, samples, s, tangents):
+    """:func:`_project` compiled: the nearest sample by a search pruned with block bounds.
+
+    The samples are cut into runs of 8, each with a centre and a radius; no sample of a run is
+    nearer to a point than |p - centre| - radius, so a run whose bound exceeds the best
+    distance so far is skipped whole. The search starts from the previous point's nearest
+    sample (carved points come in grid order), so most runs fall at the bound test. The
+    nearest sample is the exact one (ties: the lowest index), as a KD-tree's, without its
+    build and Python-level query (~1.2 ms per call for 4k points).
+    """
+    n, m = P.shape[0], samples.shape[0]
+    B = 8
+    nb = (m + B - 1) // B
+    cen = np.zeros((nb, 3))
+    rad = np.zeros(nb)
+    for b in range(nb):
+        k0, k1 = b * B, min(m, b * B + B)
+        for k in range(k0, k1):
+            for a in range(3):
+                cen[b, a] += samples[k, a]
+        for a in range(3):
+            cen[b, a] /= k1 - k0
+        r2 = 0.0
+        for k in range(k0, k1):
+            e0 = samples[k, 0] - cen[b, 0]
+            e1 = samples[k, 1] - cen[b, 1]
+            e2 = samples[k, 2] - cen[b, 2]
+            r2 = max(r2, e0 * e0 + e1 * e1 + e2 * e2)
+        # a margin far above sqrt's rounding: a skipped run is strictly farther than the best
+        rad[b] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-15
+    s_out = np.empty(n)
+    d_out = np.empty(n)
+    j_out = np.empty(n, dtype=np.int64)
+    bj = 0
+    for i in range(n):
+        p0, p1, p2 = P[i, 0], P[i, 1], P[i, 2]
+        r0, r1, r2 = p0 - samples[bj, 0], p1 - samples[bj, 1], p2 - samples[bj, 2]
+        best2 = r0 * r0 + r1 * r1 + r2 * r2
+        best = np.sqrt(best2) * (1.0 + 1e-12)
+        for b in range(nb):
+            c0, c1, c2 = p0 - cen[b, 0], p1 - cen[b, 1], p2 - cen[b, 2]
+            lim = best + rad[b]
+            if c0 * c0 + c1 * c1 + c2 * c2 > lim * lim:
+                continue
+            for k in range(b * B, min(m, b * B + B)):
+                r0, r1, r2 = p0 - samples[k, 0], p1 - samples[k, 1], p2 - samples[k, 2]
+                d2 = r0 * r0 + r1 * r1 + r2 * r2
+                if d2 < best2 or (d2 == best2 and k < bj):  # ties: the lowest index
+                    best2, bj = d2, k
+                    best = np.sqrt(best2) * (1.0 + 1e-12)
+        r0, r1, r2 = p0 - samples[bj, 0], p1 - samples[bj, 1], p2 - samples[bj, 2]
+        t0, t1, t2 = tangents[bj, 0], tangents[bj, 1], tangents[bj, 2]
+        a = r0 * t0 + r1 * t1 + r2 * t2
+        q0, q1, q2 = r0 - a * t0, r1 - a * t1, r2 - a * t2
+        s_out[i] = s[bj] + a
+        d_out[i] = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        j_out[i] = bj
+    return s_out, d_out, j_out

@@ -274,3 +274,23 @@ def test_compiled_march_matches_numpy_reference():
         got = _march_nb(P, C[0].copy(), u, 0.0025, 4, 2.5, 0.055, tube_r)
         assert ref.shape[0] >= 15 and got.shape == ref.shape
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_projection_matches_kdtree_reference(seed):
+    # fit_links projects with the pruned compiled search; the cKDTree one (_project) is its
+    # reference: the same nearest sample for every point, the same arc length and distance,
+    # on helices whose turns come back near each other (the bound must not skip a turn)
+    from pipeline.fitting import _densify, _project, _project_nb
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, rng.uniform(1.0, 8.0), rng.integers(5, 40))
+    V = 0.02 * np.column_stack([np.cos(t), np.sin(t), 0.05 * t])
+    samples, s_smp, tng = _densify(V, rng.uniform(1e-4, 5e-4), 1e-3)
+    P = V[rng.integers(0, len(V), 2000)] + rng.normal(0.0, 3e-3, (2000, 3))
+    P = np.vstack([P, rng.uniform(-0.03, 0.03, (200, 3))])  # far from the curve, any order
+    s_ref, d_ref, j_ref = _project(P, samples, s_smp, tng)
+    s_nb, d_nb, j_nb = _project_nb(P, samples, s_smp, tng)
+    np.testing.assert_array_equal(j_nb, j_ref)
+    np.testing.assert_allclose(s_nb, s_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(d_nb, d_ref, rtol=0, atol=1e-15)
