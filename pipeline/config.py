@@ -256,6 +256,10 @@ class FittingConfig(_Section):
     refine_tip: bool = Field(
         True, description="refine the magnet's tip from the silhouettes (pipeline/tip.py)"
     )
+    refine_centreline: bool = Field(
+        True,
+        description="refine the body's centreline from the silhouettes (pipeline/centreline.py)",
+    )
     moving_average: int = Field(1, ge=1, description="frames; 1 = off")
     moving_average_mode: Literal["causal", "centred"] = "causal"
 

@@ -67,7 +67,7 @@ def _references(rec) -> dict[int, dict]:
 
 def vision_from_logged(fr: ReplayFrame, rec, config: Config, references: dict | None = None):
     """The run loop's per-frame VisionOutput rebuilt from what the MCAP logged (fit re-run)."""
-    from pipeline.fitting import fit_links, with_tip
+    from pipeline.fitting import fit_links, linkfit_from_centreline, with_tip
     from pipeline.run import VisionOutput
 
     field = fr.field_world_T if fr.field_world_T is not None else np.full(3, np.nan)
@@ -87,7 +87,9 @@ def vision_from_logged(fr: ReplayFrame, rec, config: Config, references: dict | 
         fit = fit_links(cloud, config.fitting, rec.T_world_base, rec.catheter)
     except ValueError as e:
         return VisionOutput(status="dropped", reason=str(e), **common)
-    if fr.tip_refined_world is not None:  # the run's silhouette tip: an image stage, logged
+    if fr.centerline_refined_world is not None:  # the silhouettes' centreline: logged
+        fit = linkfit_from_centreline(fr.centerline_refined_world, config.fitting, rec.T_world_base)
+    elif fr.tip_refined_world is not None:  # the run's silhouette tip: an image stage, logged
         fit = with_tip(fit, fr.tip_refined_world, rec.T_world_base)
     force = None
     if all(k in fr.extra for k in ("F_x", "F_y", "F_z")):
@@ -99,6 +101,7 @@ def vision_from_logged(fr: ReplayFrame, rec, config: Config, references: dict | 
         fit=fit,
         cloud_world=np.asarray(fr.cloud_world, dtype=np.float32),
         tip_refined_world=fr.tip_refined_world,
+        centerline_refined_world=fr.centerline_refined_world,
         **common,
     )
 

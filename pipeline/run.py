@@ -29,19 +29,20 @@ import numpy as np
 
 from calibration.rig import atomic_write_text
 from pipeline.carving import Grid, carve
+from pipeline.centreline import CentrelineRefinement, refine_centreline
 from pipeline.config import Config
 from pipeline.estimators import build_estimators
 from pipeline.filtering import filter_cloud
-from pipeline.fitting import JointMovingAverage, fit_links, with_tip
+from pipeline.fitting import JointMovingAverage, fit_links, linkfit_from_centreline, with_tip
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.logger.runlog import log_frame_outcome, log_run_start, versions
-from pipeline.logger.topics import TIP_REFINED_TOPIC
+from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, TIP_REFINED_TOPIC
 from pipeline.metrics import axis_stats_mm, error_stats_mm
 from pipeline.recording import open_recording
 from pipeline.report import write_run_report
 from pipeline.segmentation import BackgroundModel, segment
-from pipeline.tip import refine_tip
+from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Cloud, Frame, FrameResult, LinkFit
 
 RUN_FORMAT = "cathtrack-run/1"
@@ -70,6 +71,8 @@ class VisionOutput:
     fit: LinkFit | None = None
     cloud_world: np.ndarray | None = None  # filtered cloud, float32 (N, 3) m
     tip_refined_world: np.ndarray | None = None  # the silhouettes' tip (pipeline/tip.py), if any
+    # the centreline refined against the silhouettes (pipeline/centreline.py), if any
+    centerline_refined_world: np.ndarray | None = None
     truth_tip_world: np.ndarray | None = None
     truth_centerline_world: np.ndarray | None = None
     references: dict = field(default_factory=dict)
@@ -179,25 +182,56 @@ def _step_fit(frame: Frame, cloud: Cloud, st: Stages, timer: _Timer) -> LinkFit:
         return fit_links(cloud, st.config.fitting, st.rec.T_world_base, st.rec.catheter)
 
 
-def _step_refine_tip(frame: Frame, fit: LinkFit, sil, st: Stages, timer: _Timer):
-    """The magnet's pose from the silhouettes: the carved tip is limited by the voxels and the
-    two-view phantom, the silhouettes by a pixel (~0.07 mm). Returns (fit, tip or None); a
-    refinement the silhouettes do not support keeps the carved fit (logged, frame kept)."""
-    if sil is None or not st.config.fitting.refine_tip:
-        return fit, None
-    try:
-        with timer("tip"):
-            return refine_fit_tip(fit, sil.masks, st.rec.rig.cameras, st.rec)
-    except ValueError as e:
-        st.logger.log(frame.t_ns, "warning", f"frame {frame.index}: tip not refined: {e}")
-        return fit, None
+def _step_refine(frame: Frame, fit: LinkFit, sil, st: Stages, timer: _Timer):
+    """The magnet's pose and the body's centreline from the silhouettes: the carved cloud is
+    limited by its voxels and the two-view phantom, the silhouettes by a pixel (~0.07 mm).
+    Returns (fit, tip or None, centreline or None); what the silhouettes do not support keeps
+    the carved fit (logged, frame kept)."""
+    if sil is None:
+        return fit, None, None
+    fit, tip, cl, reasons = refine_fit(
+        fit, sil.masks, st.rec.rig.cameras, st.rec, st.config.fitting, timer=timer
+    )
+    for why in reasons:
+        st.logger.log(frame.t_ns, "warning", f"frame {frame.index}: {why}")
+    return fit, tip, cl
 
 
-def refine_fit_tip(fit: LinkFit, masks, cameras, rec):
-    """The fit with its tip moved to the magnet pose fitted to the silhouettes (pipeline/tip.py);
-    returns (fit, TipRefinement). Raises ValueError where the silhouettes do not support it."""
-    ref = refine_tip(fit, masks, cameras, rec.catheter)
-    return with_tip(fit, ref.tip_world, rec.T_world_base), ref
+def refine_fit(
+    fit: LinkFit, masks, cameras, rec, fitting, timer: _Timer | None = None
+) -> tuple[LinkFit, TipRefinement | None, CentrelineRefinement | None, list[str]]:
+    """The fit refined from the silhouettes as ``[fitting] refine_tip`` and
+    ``refine_centreline`` ask: the magnet's pose (pipeline/tip.py), then the body's centreline
+    joined to it (pipeline/centreline.py), then the chain placed on that centreline.
+    Returns (fit, TipRefinement or None, CentrelineRefinement or None, reasons for what was
+    not refined); never raises on what the silhouettes do not support."""
+    timer = timer or _Timer()
+    tip = cl = None
+    reasons = []
+    if fitting.refine_tip:
+        try:
+            with timer("tip"):
+                tip = refine_tip(fit, masks, cameras, rec.catheter)
+        except ValueError as e:
+            reasons.append(f"tip not refined: {e}")
+    if fitting.refine_centreline and fit.centerline_world is not None:
+        magnet = None if tip is None else (tip.tip_world, tip.direction_world)
+        try:
+            with timer("centreline"):
+                cl = refine_centreline(
+                    fit.centerline_world, masks, cameras, rec.catheter, magnet=magnet
+                )
+                return (
+                    linkfit_from_centreline(cl.centerline_world, fitting, rec.T_world_base),
+                    tip,
+                    cl,
+                    reasons,
+                )
+        except ValueError as e:
+            reasons.append(f"centreline not refined: {e}")
+    if tip is not None:
+        fit = with_tip(fit, tip.tip_world, rec.T_world_base)
+    return fit, tip, cl, reasons
 
 
 def vision_step(frame: Frame, st: Stages) -> VisionOutput:
@@ -222,7 +256,7 @@ def vision_step(frame: Frame, st: Stages) -> VisionOutput:
             n_carved = len(cloud)
         cloud = _step_filter(frame, cloud, st, timer)
         fit = _step_fit(frame, cloud, st, timer)
-        fit, ref = _step_refine_tip(frame, fit, sil, st, timer)
+        fit, ref, cl = _step_refine(frame, fit, sil, st, timer)
     except ValueError as e:  # stages raise ValueError on data they cannot use
         st.logger.log(frame.t_ns, "warning", f"frame {frame.index} dropped: {e}")
         return _dropped(frame, f"frame {frame.index}: {e}", timer)
@@ -236,6 +270,9 @@ def vision_step(frame: Frame, st: Stages) -> VisionOutput:
     if ref is not None:
         metrics["tip_refine_rms_px"] = float(max(ref.rms_px.values()))
         metrics["tip_refine_shift_mm"] = float(ref.shift_m * 1e3)
+    if cl is not None:
+        metrics["centreline_refine_rms_px"] = float(max(cl.rms_px.values()))
+        metrics["centreline_refine_shift_mm"] = float(cl.shift_rms_m * 1e3)
     return VisionOutput(
         index=frame.index,
         t_ns=frame.t_ns,
@@ -246,6 +283,7 @@ def vision_step(frame: Frame, st: Stages) -> VisionOutput:
         fit=fit,
         cloud_world=cloud.points_world.astype(np.float32),
         tip_refined_world=None if ref is None else np.asarray(ref.tip_world, dtype=np.float64),
+        centerline_refined_world=None if cl is None else cl.centerline_world,
         truth_tip_world=None if frame.truth is None else frame.truth.tip_world,
         truth_centerline_world=None if frame.truth is None else frame.truth.centerline_world,
         references=dict(frame.references),
@@ -451,6 +489,10 @@ def log_estimates(logger: Logger, v: VisionOutput, r: FrameResult, *, cloud: boo
     if v.tip_refined_world is not None:  # an image-stage output replay cannot recompute
         x, y, z = (float(c) for c in v.tip_refined_world)
         logger.scalars(TIP_REFINED_TOPIC, t, {"tip_x_m": x, "tip_y_m": y, "tip_z_m": z})
+    if v.centerline_refined_world is not None:  # likewise (stored as float64: exact)
+        logger.shape(
+            CENTRELINE_REFINED_TOPIC, t, v.centerline_refined_world, color=(0.1, 0.9, 0.9, 1.0)
+        )
     if v.fit is not None:
         logger.shape("/fit/links", t, v.fit.joints_world, color=(0.1, 0.8, 0.2, 1.0))
         logger.scalars("/fit/metrics", t, _fit_metrics(v.fit))

@@ -118,3 +118,6 @@ __all__ = [
 # The magnet tip refined from the silhouettes (pipeline/tip.py): an image-stage output that
 # replay, which has no images, reads back instead of recomputing.
 TIP_REFINED_TOPIC = "/fit/tip_refined"
+# The body's centreline refined against the silhouettes (pipeline/centreline.py), for the
+# same reason: replay places the chain on it.
+CENTRELINE_REFINED_TOPIC = "/fit/centreline_refined"

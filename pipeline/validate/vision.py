@@ -26,7 +26,7 @@ from pipeline.config import Config, FittingConfig
 from pipeline.filtering import filter_cloud, phantom_fraction
 from pipeline.fitting import fit_circle, fit_links, menger_curvature
 from pipeline.recording import open_recording
-from pipeline.run import refine_fit_tip
+from pipeline.run import refine_fit
 from pipeline.segmentation import BackgroundModel, segment
 from pipeline.types import Cloud
 from pipeline.ultrasound import sweep
@@ -103,7 +103,16 @@ class _Chain:
             "carving": [],
             "filtering": [],
             "fitting": [],
+            "refinement": [],
         }
+        self.refined = False
+
+    @property
+    def tip_margin_m(self) -> float:
+        """How much of the body before the magnet :func:`body_curvature` leaves out: the
+        carved fit extrapolates the last 7.5 mm (the magnet's phantom reaches over it); the
+        refined centreline measures it up to where the magnet hides it, then joins the magnet."""
+        return 0.5e-3 if self.refined else 7.5e-3
 
     def frames(self):
         for fr in self.rec:
@@ -136,16 +145,17 @@ class _Chain:
         return sil, carved, filt
 
     def fit(self, cloud, fitting: FittingConfig | None = None, sil=None):
-        """The link fit; with ``sil`` (and ``[fitting] refine_tip``) its tip refined from the
-        silhouettes as ``cathtrack run`` does (kept as fitted where they do not support it)."""
+        """The link fit; with ``sil`` refined from the silhouettes (tip and centreline, as
+        ``[fitting] refine_tip`` / ``refine_centreline`` ask) as ``cathtrack run`` does."""
+        fc = fitting or self.cfg.fitting
         t0 = time.perf_counter()
-        f = fit_links(cloud, fitting or self.cfg.fitting, self.rec.T_world_base, self.rec.catheter)
-        if sil is not None and self.cfg.fitting.refine_tip:
-            try:
-                f, _ = refine_fit_tip(f, sil.masks, self.rec.rig.cameras, self.rec)
-            except ValueError:
-                pass
+        f = fit_links(cloud, fc, self.rec.T_world_base, self.rec.catheter)
         self.times["fitting"].append(time.perf_counter() - t0)
+        if sil is not None:
+            t0 = time.perf_counter()
+            f, _, cl, _ = refine_fit(f, sil.masks, self.rec.rig.cameras, self.rec, fc)
+            self.refined = cl is not None
+            self.times["refinement"].append(time.perf_counter() - t0)
         return f
 
 
@@ -230,7 +240,9 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         try:
             sil, carved, filt = ch.cloud(fr)
             account(ch, sil, carved, filt, fr)
-            f = ch.fit(filt, ch.cfg.fitting.model_copy(update=dict(n_links=7)))
+            fc7 = ch.cfg.fitting.model_copy(update=dict(n_links=7))
+            f_cloud = ch.fit(filt, fc7)  # the noise protocol perturbs the cloud alone
+            f = ch.fit(filt, fc7, sil=sil)
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A1 frame {fr.index}: {e}")
             continue
@@ -239,8 +251,8 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         a1_glob.append(_pct(r, 1 / k_true))
         kt = menger_curvature(Jb[:-2], Jb[1:-1], Jb[2:])
         a1_tri.append(np.max(np.abs(_pct(1 / kt, 1 / k_true))) if kt.size else float("nan"))
-        a1_cent.append(_pct(1 / body_curvature(f, cat), 1 / k_true))
-        noise_clouds.append((filt, f))
+        a1_cent.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), 1 / k_true))
+        noise_clouds.append((filt, f_cloud))
     res["A1_radius_global_err_pct"] = float(np.nanmean(np.abs(a1_glob)))
     res["A1_radius_triple_max_err_pct"] = float(np.nanmax(a1_tri))
     res["A1_radius_centreline_err_pct"] = float(np.nanmean(np.abs(a1_cent)))
@@ -253,7 +265,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         try:
             sil, carved, filt = ch.cloud(fr)
             account(ch, sil, carved, filt, fr)
-            f = ch.fit(filt)
+            f = ch.fit(filt, sil=sil)
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A2 frame {fr.index}: {e}")
             continue
@@ -261,7 +273,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         sC = _arc_position(C)
         _, _, r_true, _ = fit_circle(C[sC <= cat.body_length_m])
         bends.append(math.degrees(cat.body_length_m / r_true))
-        errs.append(_pct(1 / body_curvature(f, cat), r_true))
+        errs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), r_true))
         rj = _radius(body_joints(f, cat))
         errs_joint.append(_pct(rj, r_true))
     bends, errs = np.array(bends), np.array(errs)
@@ -302,7 +314,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     for fr in ch.frames():
         try:
             sil, carved, filt = ch.cloud(fr)
-            f = ch.fit(filt, ch.cfg.fitting.model_copy(update=dict(n_links=19)))
+            f = ch.fit(filt, ch.cfg.fitting.model_copy(update=dict(n_links=19)), sil=sil)
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A3 frame {fr.index}: {e}")
             continue
@@ -343,7 +355,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         b2["d_true"].append(d_t)
         b2["alpha_true"].append(a_t)
         r_true = cat.body_length_m / math.radians(60.0)
-        rs.append(_pct(1 / body_curvature(f, cat), r_true))
+        rs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), r_true))
         for mode, dest in (("circle", ru), ("mean", ru_mean)):
             sw = sweep(filt, us_cfg.model_copy(update=dict(centre_fit=mode)), t0_ns=fr.t_ns)
             try:

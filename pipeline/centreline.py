@@ -1,0 +1,282 @@
+"""Centreline refinement from the silhouettes: the body's axis triangulated from its outlines.
+
+The carved cloud places the body only to its voxels (0.5 mm for a 2 mm body), and its slices
+alias: the link fit's centreline wanders by 0.1-0.3 mm with a slowly varying pattern that no
+smoothing removes, which is what limits the curvature of protocols A1-A3 (``cathtrack validate
+vision``). The silhouettes are seven times finer (a pixel is ~0.07 mm at 300 mm with f ~ 4266
+px) and the cameras are calibrated, so this module measures the axis in them, as
+:mod:`pipeline.tip` does for the magnet:
+
+* Under a pinhole camera the outline of a thin tube is a band about the image of its axis: the
+  midpoint of the band's two edges, taken across the band, is the image of the axis to second
+  order in r / depth (~1/300 here, so ~3 um). The midline needs neither the radius nor the
+  obliquity of the tube, which the band's width depends on.
+* The band's edges are the masks' "crack" points (:func:`pipeline.tip._cracks`): midpoints
+  between adjacent pixels on either side of the boundary, unbiased on average. Each is given to
+  the nearest centreline sample's image and measured across the image tangent there; a sample's
+  midline offset (px) is the mean of its two sides, kept only where both sides have points and
+  the band is as wide as the tube's image (a crossing or a touching branch widens it).
+* One camera fixes a sample's axis point along one direction (its image normal, back-projected);
+  two calibrated cameras fix it up to the tangent, which is held. The corrections of all samples
+  are one weighted least-squares problem (Gauss-Newton on the projection, pixels as residuals)
+  with a small penalty on the corrections' second differences: it bridges samples one camera
+  sees end-on or not at all, and is too weak to bend a real shape (its scale is below a pixel
+  over 3 mm).
+
+Only the flexible body is refined (the magnet is wider and rigid: :mod:`pipeline.tip`); its
+distal end is joined to the magnet's proximal cap when that pose is known.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solveh_banded
+from scipy.spatial import cKDTree
+
+from calibration import Camera
+from pipeline.tip import _cracks
+from pipeline.types import Catheter
+
+
+@dataclass(frozen=True)
+class CentrelineRefinement:
+    """The body's centreline fitted to the silhouettes.
+
+    ``centerline_world`` (K, 3) m, base first: the refined body followed by the magnet's axis
+    (unchanged, or from ``magnet`` when given). ``rms_px`` per camera: RMS of the used samples'
+    midline offsets after the fit; ``coverage`` per camera: fraction of body samples whose
+    midline that camera measured; ``shift_rms_m``: RMS move of the body samples.
+    """
+
+    centerline_world: np.ndarray
+    rms_px: Mapping[str, float] = field(default_factory=dict)
+    coverage: Mapping[str, float] = field(default_factory=dict)
+    shift_rms_m: float = float("nan")
+    iterations: int = 0
+
+
+def _arc(C: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+
+
+def _resample(C: np.ndarray, step: float) -> np.ndarray:
+    s = _arc(C)
+    n = max(4, int(np.ceil(s[-1] / step)) + 1)
+    u = np.linspace(0.0, s[-1], n)
+    return np.column_stack([np.interp(u, s, C[:, a]) for a in range(3)])
+
+
+def _tangents(P: np.ndarray) -> np.ndarray:
+    T = np.gradient(P, axis=0)
+    return T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-300)
+
+
+def _midlines(cam: Camera, mask: np.ndarray, P: np.ndarray, T: np.ndarray, r: float, gate: float):
+    """Per sample: the image normal's back-projection a (N, 3) (px per m), the midline offset
+    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample)."""
+    n_s = P.shape[0]
+    h_m = 1e-6
+    uv_all = cam.project(np.concatenate([P, P + h_m * T]))
+    uv, uv_t = uv_all[:n_s], uv_all[n_s:]
+    a = np.zeros((n_s, 3))
+    d = np.zeros(n_s)
+    w = np.zeros(n_s)
+    ok = np.all(np.isfinite(uv), axis=1)
+    H, W = mask.shape[:2]
+    z = cam.to_camera(P)[:, 2]
+    f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+    half_px = f * r / np.maximum(z, 1e-9)  # the tube's half-width in the image
+    tau = (uv_t - uv) / h_m  # px per m of arc
+    tau_len = np.linalg.norm(tau, axis=1)
+    # a tube seen within ~17 deg of end-on has no band to take a midline across
+    ok &= tau_len > 0.3 * f / np.maximum(z, 1e-9)
+    ok &= (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
+    if ok.sum() < 2:
+        return a, d, w
+    tau = tau / np.maximum(tau_len[:, None], 1e-300)
+    nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
+    reach = float(half_px[ok].max()) + gate + 2.0
+    lo = np.floor(uv[ok].min(axis=0) - reach).astype(int)
+    hi = np.ceil(uv[ok].max(axis=0) + reach).astype(int)
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
+    cr = _cracks(mask, x0, y0, x1, y1)
+    if cr.shape[0] == 0:
+        return a, d, w
+    idx_ok = np.flatnonzero(ok)
+    dist, j = cKDTree(uv[idx_ok]).query(cr, distance_upper_bound=reach)
+    sel = np.isfinite(dist)
+    cr, j = cr[sel], idx_ok[j[sel]]
+    rel = cr - uv[j]
+    along = np.einsum("ij,ij->i", rel, tau[j])
+    off = np.einsum("ij,ij->i", rel, nrm[j])
+    # the sample's slab across the band, and points near the expected edges only
+    spacing = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    slab = 0.75 * np.median(spacing[np.isfinite(spacing)]) if spacing.size else 1.0
+    keep = (np.abs(along) <= slab) & (np.abs(np.abs(off) - half_px[j]) <= gate)
+    # the base's slab reaches past the body's end face (whose outline is not the band's) and
+    # the rest is half a slab: it is continued from its neighbours instead
+    keep &= j != 0
+    j, off = j[keep], off[keep]
+    plus = off > 0
+    cnt_p = np.bincount(j[plus], minlength=n_s)
+    cnt_m = np.bincount(j[~plus], minlength=n_s)
+    sum_p = np.bincount(j[plus], weights=off[plus], minlength=n_s)
+    sum_m = np.bincount(j[~plus], weights=off[~plus], minlength=n_s)
+    both = ok & (cnt_p >= 2) & (cnt_m >= 2)
+    mean_p = np.where(both, sum_p / np.maximum(cnt_p, 1), 0.0)
+    mean_m = np.where(both, sum_m / np.maximum(cnt_m, 1), 0.0)
+    width = mean_p - mean_m
+    # a crossing or touching branch widens the band: that sample is not a midline
+    both &= np.abs(width - 2 * half_px) <= np.maximum(2.0, 0.15 * 2 * half_px)
+    d[both] = 0.5 * (mean_p[both] + mean_m[both])
+    # crack points scatter by ~0.3 px about the edge: the midline's variance
+    var = 0.09 / 4 * (1 / np.maximum(cnt_p, 1) + 1 / np.maximum(cnt_m, 1))
+    w[both] = 1.0 / (var[both] + 0.01)  # floor: ~0.1 px of model error per sample
+    # d(offset)/d(point): the image normal through the projection's Jacobian
+    hx = h_m * np.eye(3)
+    Pk = P[both]
+    uvk = uv[both]
+    J = np.stack([(cam.project(Pk + hx[i]) - uvk) / h_m for i in range(3)], axis=2)  # (n, 2, 3)
+    a[both] = np.einsum("ni,nij->nj", nrm[both], J)
+    return a, d, w
+
+
+def refine_centreline(
+    centerline_world: np.ndarray,
+    masks: Mapping[str, np.ndarray],
+    cameras: Mapping[str, Camera],
+    catheter: Catheter,
+    *,
+    magnet: tuple[np.ndarray, np.ndarray] | None = None,
+    step_m: float = 0.5e-3,
+    iterations: int = 3,
+    gate_px: tuple[float, ...] = (6.0, 3.0, 2.0),
+    smooth_length_m: float = 0.25e-3,
+    min_coverage: float = 0.5,
+) -> CentrelineRefinement:
+    """Refine a fitted centreline (K, 3) world m, base first, against the silhouettes.
+
+    ``masks`` and ``cameras`` by camera name (the silhouettes the cloud was carved from);
+    ``magnet``: the magnet's fitted pose ``(tip_world, direction_world)`` (pipeline/tip.py), to
+    which the body's end is joined; without it the input's magnet part is kept.
+    ``step_m``: spacing of the refined samples. ``gate_px``: outline points farther than this
+    from the expected band edge are ignored, one value per iteration (the last repeats).
+    ``smooth_length_m``: the corrections' second differences are weighed so that over this
+    length they cost as much as a sample's midlines (a correlation length: it bridges samples
+    no camera measures without smoothing the shape itself). Raises ``ValueError`` when fewer than two cameras
+    measure at least ``min_coverage`` of the body's samples.
+    """
+    C = np.asarray(centerline_world, dtype=np.float64)
+    if C.ndim != 2 or C.shape[1] != 3 or C.shape[0] < 4 or not np.all(np.isfinite(C)):
+        raise ValueError(f"refine_centreline: need a finite (K >= 4, 3) centreline; got {C.shape}")
+    names = [n for n in cameras if n in masks]
+    if len(names) < 2:
+        raise ValueError(f"refine_centreline needs two cameras' silhouettes; got {list(masks)}")
+    s = _arc(C)
+    Lm = float(catheter.magnet_length_m)
+    s_body = s[-1] - Lm
+    if magnet is not None:
+        t_m, u_m = (np.asarray(v, dtype=np.float64) for v in magnet)
+        m_prox = t_m - Lm * u_m
+    body = C[s <= s_body + 1e-12]
+    if body.shape[0] < 4:
+        raise ValueError("refine_centreline: the body is shorter than 4 samples")
+    P0 = _resample(body, step_m)
+    P = P0.copy()
+    n = P.shape[0]
+    r = float(catheter.body_radius_m)
+    # second differences (n - 2, n) of the correction field, per coordinate
+    D2 = np.zeros((n - 2, n))
+    i = np.arange(n - 2)
+    D2[i, i], D2[i, i + 1], D2[i, i + 2] = 1.0, -2.0, 1.0
+    stats: dict[str, tuple[float, float]] = {}
+    it = 0
+    for it in range(1, iterations + 1):
+        gate = gate_px[min(it - 1, len(gate_px) - 1)]
+        T = _tangents(P)
+        # normal equations of the 3n corrections, assembled as (n, 3, 3) blocks plus the band
+        A = np.zeros((n, 3, 3))
+        b = np.zeros((n, 3))
+        cover = {}
+        for name in names:
+            a, d, w = _midlines(cameras[name], np.asarray(masks[name], bool), P, T, r, gate)
+            A += (w[:, None, None] * a[:, :, None]) * a[:, None, :]
+            b += (w * d)[:, None] * a  # the axis' image is d px along the normal: a . dx = d
+            used = w > 0
+            cover[name] = float(used.mean())
+            stats[name] = (
+                float(np.sqrt(np.mean(d[used] ** 2))) if used.any() else float("nan"),
+                cover[name],
+            )
+        if sum(c >= min_coverage for c in cover.values()) < 2:
+            raise ValueError(
+                "refine_centreline: the silhouettes show too little of the body "
+                + ", ".join(f"{k} {100 * v:.0f}%" for k, v in cover.items())
+                + f" (need {100 * min_coverage:.0f}% in two cameras)"
+            )
+        ev = np.linalg.eigvalsh(A)  # (n, 3)
+        wt = float(np.median(ev[ev[:, -1] > 0, -1])) if np.any(ev[:, -1] > 0) else 1.0
+        # hold the tangential component (the band does not observe it), weakly: the ends'
+        # constraints may stretch the body
+        A += 1e-3 * wt * T[:, :, None] * T[:, None, :]
+        A[0] += 1e2 * wt * np.outer(T[0], T[0])  # the base: where the fitter put it, along
+        if magnet is not None:  # the body ends at the magnet's proximal cap centre
+            A[-1] += 1e2 * wt * np.eye(3)
+            b[-1] += 1e2 * wt * (m_prox - P[-1])
+        lam = wt * (smooth_length_m / step_m) ** 4
+        M = np.zeros((3 * n, 3 * n))
+        for k in range(n):
+            M[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] = A[k]
+        if magnet is not None:
+            # ... along the magnet's axis (the magnet is bonded to the body: the tangent is
+            # continuous): (I - u u^T)(P[-1] - P[-2]) = 0, a penalty on the last difference
+            Q = 1e2 * wt * (np.eye(3) - np.outer(u_m, u_m))
+            e = P[-1] - P[-2]
+            i1, i2 = slice(3 * n - 3, 3 * n), slice(3 * n - 6, 3 * n - 3)
+            M[i1, i1] += Q
+            M[i2, i2] += Q
+            M[i1, i2] -= Q
+            M[i2, i1] -= Q
+            b[-1] -= Q @ e
+            b[-2] += Q @ e
+        S = lam * (D2.T @ D2)
+        for c in range(3):
+            M[c::3, c::3] += S
+        M[np.diag_indices(3 * n)] += 1e-9 * wt
+        # the penalty is on the shape's second differences (not the corrections'): a circle's
+        # are constant, so its fourth differences, which the penalty's gradient is, vanish and a
+        # constant-curvature stretch is not biased; where no camera measures, the body is
+        # continued as the cubic that joins its measured neighbours
+        b -= lam * (D2.T @ (D2 @ P))
+        dx = _solve_banded_sym(M, b.reshape(-1), bandwidth=8).reshape(n, 3)
+        P = P + dx
+        if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6:
+            break
+    # the body's end joins the magnet's proximal cap (its pose from the silhouettes) or the
+    # input's magnet part
+    if magnet is not None:
+        tail = m_prox + np.outer(np.linspace(0.0, Lm, max(2, int(np.ceil(Lm / step_m)) + 1)), u_m)
+    else:
+        tail = C[s > s_body + 1e-12]
+    out = np.vstack([P, tail])
+    return CentrelineRefinement(
+        centerline_world=out,
+        rms_px={k: v[0] for k, v in stats.items()},
+        coverage={k: v[1] for k, v in stats.items()},
+        shift_rms_m=float(np.sqrt(np.mean(np.sum((P - P0) ** 2, axis=1)))),
+        iterations=it,
+    )
+
+
+def _solve_banded_sym(M: np.ndarray, b: np.ndarray, bandwidth: int) -> np.ndarray:
+    """Solve M x = b for a symmetric positive-definite M whose entries vanish beyond
+    ``bandwidth`` off the diagonal (scipy's banded Cholesky, upper form)."""
+    N = M.shape[0]
+    ab = np.zeros((bandwidth + 1, N))
+    for k in range(bandwidth + 1):
+        ab[bandwidth - k, k:] = np.diagonal(M, k)
+    return solveh_banded(ab, b)
