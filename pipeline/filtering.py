@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 import open3d as o3d
+from numba import njit
 from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
@@ -405,27 +406,34 @@ def filter_cloud(
         Pk = P[idx]
         start = Pk[np.argmin(np.linalg.norm(Pk - base, axis=1))]
         if cfg.centreline_method == "track":
-            C = _track_centreline(
-                Pk,
-                base,
-                T[:3, 2],
-                cfg.centreline_step_m,
-                r_body + cfg.track_kernel_voxels * voxel,
-                cfg.track_max_turn_rad,
-                np.inf if catheter is None else catheter.body_length_m,
-                np.inf if catheter is None else catheter.length_m,
+            section_m = (
                 # the two-view hull's square round the body: half-diagonal, plus slack
                 (r_body + voxel / 2) * math.sqrt(2) + cfg.section_slack_voxels * voxel
                 if cfg.section_slack_voxels >= 0
-                else 0.0,
+                else 0.0
+            )
+            magnet_section_m = (
                 (max(r_mag, r_body) + voxel / 2) * math.sqrt(2) + 2 * voxel
                 if cfg.magnet_sections
-                else 0.0,
+                else 0.0
             )
+            C = _track_centreline_nb(
+                np.ascontiguousarray(Pk),
+                np.ascontiguousarray(base, dtype=np.float64),
+                np.ascontiguousarray(T[:3, 2]),
+                float(cfg.centreline_step_m),
+                float(r_body + cfg.track_kernel_voxels * voxel),
+                float(cfg.track_max_turn_rad),
+                float(np.inf if catheter is None else catheter.body_length_m),
+                float(np.inf if catheter is None else catheter.length_m),
+                float(section_m),
+                float(magnet_section_m),
+            )
+            C = None if C.shape[0] == 0 else C
         else:
             C = _geodesic_centreline(Pk, start, voxel, cfg.centreline_step_m)
         if C is not None:
-            d, s = _track_distance(Pk, C) if len(C) > 2 else tube_distance(Pk, C)
+            d, s = _track_distance_nb(Pk, C) if len(C) > 2 else tube_distance(Pk, C)
             total = np.linalg.norm(np.diff(C, axis=0), axis=1).sum()
             # only the thin body is trimmed: across the magnet (as wide as the slabs are long)
             # the centreline is a poor axis, so the magnet and a few slabs before it are kept
@@ -453,3 +461,239 @@ def filter_cloud(
     if pts.shape[0] == 0:
         raise ValueError("filtering: no points left")
     return Cloud(points_world=pts, voxel_m=out_voxel, indices=ind, lo_m=cloud.lo_m, t_ns=t_ns)
+
+
+# --------------------------------------------------------------------------- compiled kernels
+# The track is ~60 short steps, each a ball query and a few NumPy calls on a few hundred
+# points: ~70 us of per-call overhead a step. Compiled, a ball is a brute-force distance pass
+# over the cloud (a few thousand points: cheaper than a KD-tree query from Python).
+
+
+@njit(cache=True)
+def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
+    """Indices of the points within r of p (as cKDTree.query_ball_point) into out; count.
+
+    ``P`` is sorted by its x coordinate (``x_sorted``): only the slab |x - p0| <= r is scanned.
+    """
+    r2 = r * r
+    m = 0
+    i0 = np.searchsorted(x_sorted, p0 - r)
+    i1 = np.searchsorted(x_sorted, p0 + r, side="right")
+    for i in range(i0, i1):
+        e0, e1, e2 = P[i, 0] - p0, P[i, 1] - p1, P[i, 2] - p2
+        if e0 * e0 + e1 * e1 + e2 * e2 <= r2:
+            out[m] = i
+            m += 1
+    return m
+
+
+@njit(cache=True)
+def _track_centreline_nb(
+    P_in,
+    start,
+    direction,
+    step,
+    kernel_m,
+    max_turn_rad,
+    body_length_m,
+    length_m,
+    section_m,
+    magnet_section_m,
+):
+    """:func:`_track_centreline` compiled (the same steps); an empty (0, 3) array for None.
+
+    Vectors are three scalars in the loops: a small array per point would be a heap allocation.
+    """
+    n = P_in.shape[0]
+    P = P_in[np.argsort(P_in[:, 0], kind="mergesort")]
+    xs = P[:, 0].copy()
+    buf = np.empty(n, dtype=np.int64)
+    Q = np.empty((n, 3))
+    c0, c1, c2 = start[0], start[1], start[2]
+    nu = math.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
+    u0, u1, u2 = direction[0] / nu, direction[1] / nu, direction[2] / nu
+    if _nb_ball(P, xs, c0, c1, c2, 2 * kernel_m, buf) < 2:
+        return np.zeros((0, 3))
+    out = np.empty((4098, 3))
+    out[0, 0], out[0, 1], out[0, 2] = c0, c1, c2
+    n_out = 1
+    cos_max, sin_max = math.cos(max_turn_rad), math.sin(max_turn_rad)
+    tol2 = (0.02 * kernel_m) ** 2
+    half = step / 2
+    section2 = section_m**2
+    reach = math.hypot(section_m + step, half)
+    s = 0.0
+    straight = False
+    for _ in range(4096):
+        if s + step > length_m:
+            break
+        if s >= body_length_m - step and not straight:
+            straight = True
+            k = min(n_out, 6)
+            if k >= 3:
+                # np.polyfit(t, out[-k:], 2)[1]: least squares on the column-scaled Vandermonde
+                A = np.empty((k, 3))
+                for i in range(k):
+                    t = (i - k + 1) * step
+                    A[i, 0], A[i, 1], A[i, 2] = t * t, t, 1.0
+                scale = np.sqrt((A * A).sum(axis=0))
+                A = A / scale
+                Y = out[n_out - k : n_out].copy()
+                coef = np.linalg.lstsq(A, Y, k * 2.220446049250313e-16)[0]
+                d0, d1, d2 = coef[1, 0] / scale[1], coef[1, 1] / scale[1], coef[1, 2] / scale[1]
+                nd = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
+                u0, u1, u2 = d0 / nd, d1 / nd, d2 / nd
+        p0, p1, p2 = c0 + step * u0, c1 + step * u1, c2 + step * u2
+        if straight:  # the magnet: straight on while there are points
+            if _nb_ball(P, xs, p0, p1, p2, kernel_m, buf) < 3:
+                break
+            if magnet_section_m > 0:
+                m_nb = _nb_ball(P, xs, p0, p1, p2, math.hypot(magnet_section_m, half), buf)
+                a0 = a1 = a2 = 0.0
+                n_sel = 0
+                ms2 = magnet_section_m**2
+                for i in range(m_nb):
+                    j = buf[i]
+                    q0, q1, q2 = P[j, 0] - p0, P[j, 1] - p1, P[j, 2] - p2
+                    a = q0 * u0 + q1 * u1 + q2 * u2
+                    q0, q1, q2 = q0 - a * u0, q1 - a * u1, q2 - a * u2
+                    if abs(a) <= half and q0 * q0 + q1 * q1 + q2 * q2 <= ms2:
+                        a0 += q0
+                        a1 += q1
+                        a2 += q2
+                        n_sel += 1
+                if n_sel >= 3:
+                    p0, p1, p2 = p0 + a0 / n_sel, p1 + a1 / n_sel, p2 + a2 / n_sel
+            c0, c1, c2 = p0, p1, p2
+            s += step
+            out[n_out, 0], out[n_out, 1], out[n_out, 2] = c0, c1, c2
+            n_out += 1
+            continue
+        n_nb = 0
+        ghost = section_m <= 0
+        if not ghost:
+            m_nb = _nb_ball(P, xs, p0, p1, p2, reach, buf)
+            s0 = s1 = s2 = 0.0
+            for i in range(m_nb):
+                j = buf[i]
+                q0, q1, q2 = P[j, 0] - p0, P[j, 1] - p1, P[j, 2] - p2
+                a = q0 * u0 + q1 * u1 + q2 * u2
+                if abs(a) <= half:
+                    q0, q1, q2 = q0 - a * u0, q1 - a * u1, q2 - a * u2
+                    Q[n_nb, 0], Q[n_nb, 1], Q[n_nb, 2] = q0, q1, q2
+                    s0 += q0
+                    s1 += q1
+                    s2 += q2
+                    n_nb += 1
+            if n_nb >= 3:
+                m0, m1, m2 = s0 / n_nb, s1 / n_nb, s2 / n_nb
+                # wider than the clean section round the prediction or round the mean: ghost
+                far2 = 0.0
+                for i in range(n_nb):
+                    far2 = max(far2, Q[i, 0] ** 2 + Q[i, 1] ** 2 + Q[i, 2] ** 2)
+                ghost = far2 > section2
+                if not ghost and m0 * m0 + m1 * m1 + m2 * m2 >= tol2:
+                    far2 = 0.0
+                    for i in range(n_nb):
+                        q0, q1, q2 = Q[i, 0] - m0, Q[i, 1] - m1, Q[i, 2] - m2
+                        far2 = max(far2, q0 * q0 + q1 * q1 + q2 * q2)
+                    ghost = far2 > section2
+                if not ghost:
+                    p0, p1, p2 = p0 + m0, p1 + m1, p2 + m2
+        if n_nb < 3 and not ghost:
+            break
+        for _it in range(8 if ghost else 0):
+            n_nb = _nb_ball(P, xs, p0, p1, p2, kernel_m, buf)
+            if n_nb < 3:
+                break
+            # keep the new centre one step ahead: only the part of the shift across the track
+            s0 = s1 = s2 = 0.0
+            for i in range(n_nb):
+                j = buf[i]
+                s0 += P[j, 0]
+                s1 += P[j, 1]
+                s2 += P[j, 2]
+            d0, d1, d2 = s0 / n_nb - p0, s1 / n_nb - p1, s2 / n_nb - p2
+            a = d0 * u0 + d1 * u1 + d2 * u2
+            d0, d1, d2 = d0 - a * u0, d1 - a * u1, d2 - a * u2
+            p0, p1, p2 = p0 + d0, p1 + d1, p2 + d2
+            if d0 * d0 + d1 * d1 + d2 * d2 < tol2:
+                break
+        if n_nb < 3:
+            break
+        v0, v1, v2 = p0 - c0, p1 - c1, p2 - c2
+        nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if nv < 1e-9:
+            break
+        v0, v1, v2 = v0 / nv, v1 / nv, v2 / nv
+        vu = v0 * u0 + v1 * u1 + v2 * u2
+        if vu < cos_max:  # turn bounded: rotate u toward v by at most max_turn_rad
+            w0, w1, w2 = v0 - vu * u0, v1 - vu * u1, v2 - vu * u2
+            nw = max(math.sqrt(w0 * w0 + w1 * w1 + w2 * w2), 1e-12)
+            w0, w1, w2 = w0 / nw, w1 / nw, w2 / nw
+            v0, v1, v2 = (
+                cos_max * u0 + sin_max * w0,
+                cos_max * u1 + sin_max * w1,
+                cos_max * u2 + sin_max * w2,
+            )
+            p0, p1, p2 = c0 + step * v0, c1 + step * v1, c2 + step * v2
+        c0, c1, c2 = p0, p1, p2
+        u0, u1, u2 = v0, v1, v2
+        s += step
+        out[n_out, 0], out[n_out, 1], out[n_out, 2] = c0, c1, c2
+        n_out += 1
+    if n_out < 2:
+        return np.zeros((0, 3))
+    # the last centre sits up to a step before the tip: end at the farthest point ahead
+    far = -np.inf
+    for i in range(n):
+        q0, q1, q2 = P[i, 0] - c0, P[i, 1] - c1, P[i, 2] - c2
+        a = q0 * u0 + q1 * u1 + q2 * u2
+        q0, q1, q2 = q0 - a * u0, q1 - a * u1, q2 - a * u2
+        if a > 0 and math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) <= kernel_m:
+            far = max(far, a)
+    if far > -np.inf:
+        # not past the catheter's length: the two views' phantom reaches on beyond the tip
+        e = min(far, max(length_m - s, 0.0))
+        out[n_out, 0], out[n_out, 1], out[n_out, 2] = c0 + e * u0, c1 + e * u1, c2 + e * u2
+        n_out += 1
+    return out[:n_out].copy()
+
+
+@njit(cache=True)
+def _track_distance_nb(P, C):
+    """:func:`_track_distance` compiled: the nearest centre by a scan (a track has a few dozen
+    centres; ties: the lowest index, as the foot point search needs only one of them)."""
+    n, m = P.shape[0], C.shape[0]
+    ns = m - 1
+    seg = np.empty((ns, 3))
+    L2 = np.empty(ns)
+    cum = np.zeros(m)
+    for k in range(ns):
+        e0, e1, e2 = C[k + 1, 0] - C[k, 0], C[k + 1, 1] - C[k, 1], C[k + 1, 2] - C[k, 2]
+        seg[k, 0], seg[k, 1], seg[k, 2] = e0, e1, e2
+        L2[k] = max(e0 * e0 + e1 * e1 + e2 * e2, 1e-300)
+        cum[k + 1] = cum[k] + math.sqrt(L2[k])
+    best_d = np.empty(n)
+    best_s = np.empty(n)
+    for i in range(n):
+        p0, p1, p2 = P[i, 0], P[i, 1], P[i, 2]
+        j = 0
+        b2 = np.inf
+        for k in range(m):
+            e0, e1, e2 = p0 - C[k, 0], p1 - C[k, 1], p2 - C[k, 2]
+            d2 = e0 * e0 + e1 * e1 + e2 * e2
+            if d2 < b2:
+                b2, j = d2, k
+        bd, bs = np.inf, 0.0
+        for k in (max(j - 1, 0), min(j, ns - 1)):
+            r0, r1, r2 = p0 - C[k, 0], p1 - C[k, 1], p2 - C[k, 2]
+            t = (r0 * seg[k, 0] + r1 * seg[k, 1] + r2 * seg[k, 2]) / L2[k]
+            t = min(max(t, 0.0), 1.0)
+            r0, r1, r2 = r0 - t * seg[k, 0], r1 - t * seg[k, 1], r2 - t * seg[k, 2]
+            d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            if d < bd:
+                bd, bs = d, cum[k] + t * (cum[k + 1] - cum[k])
+        best_d[i] = bd
+        best_s[i] = bs
+    return best_d, best_s

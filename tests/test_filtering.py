@@ -189,3 +189,65 @@ def test_real_carving_of_the_rig_views(kappa_per_m, body_kept_min, magnet_kept_m
     assert body_phantom(out.points_world) < 0.6 * body_phantom(geo.points_world)
     assert phantom_fraction(out.points_world, *args) < 0.5 * phantom_fraction(P, *args)
     assert phantom_fraction(out.points_world, *args) < phantom_fraction(geo.points_world, *args)
+
+
+@pytest.mark.parametrize("bend_deg,azimuth_deg", [(30.0, 0.0), (100.0, 40.0), (170.0, 75.0)])
+@pytest.mark.parametrize("sections", [True, False])
+def test_compiled_track_matches_numpy_reference(bend_deg, azimuth_deg, sections):
+    # filter_cloud runs the numba track; the NumPy/cKDTree one (_track_centreline) is its
+    # reference: the same centres on two-view hulls with ghost volume in the bend and stray
+    # points, with the clean-section test and magnet sections or the kernel alone
+    from pipeline.filtering import _track_centreline, _track_centreline_nb
+
+    cat = bigmag_catheter()
+    _s, _C, H = two_view_hull(bend_deg, azimuth_deg, cat)
+    rng = np.random.default_rng(int(bend_deg))
+    P = np.vstack([H, H[rng.integers(0, len(H), 60)] + rng.normal(0, 1.5e-3, (60, 3))])
+    P = P[rng.permutation(len(P))]  # any order: the compiled one sorts, the tree does not care
+    r_body, r_mag = cat.body_radius_m, cat.magnet_radius_m
+    args = (
+        P,
+        np.zeros(3),
+        T_WB[:3, 2].copy(),
+        1e-3,
+        r_body + VOXEL,
+        0.35,
+        cat.body_length_m,
+        cat.length_m,
+        (r_body + VOXEL / 2) * math.sqrt(2) + 2 * VOXEL if sections else 0.0,
+        (max(r_mag, r_body) + VOXEL / 2) * math.sqrt(2) + 2 * VOXEL if sections else 0.0,
+    )
+    ref = _track_centreline(*args)
+    got = _track_centreline_nb(*args)
+    assert ref is not None and ref.shape[0] >= 20
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
+def test_compiled_track_none_without_points_at_the_base():
+    from pipeline.filtering import _track_centreline, _track_centreline_nb
+
+    P = np.random.default_rng(1).normal(0.03, 1e-3, (200, 3))
+    args = (P, np.zeros(3), np.array([1.0, 0, 0]), 1e-3, 1.4e-3, 0.35, 0.045, 0.05, 2e-3, 4e-3)
+    assert _track_centreline(*args) is None
+    assert _track_centreline_nb(*args).shape == (0, 3)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_track_distance_matches_references(seed):
+    # the compiled foot-point search against the cKDTree one it replaces and against the
+    # dense-sample tube_distance, on a wavy track of ~1 mm steps
+    from pipeline.filtering import _track_distance, _track_distance_nb
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 0.05, 51)
+    C = np.column_stack([t, 0.01 * np.sin(60 * t + seed), 0.005 * np.cos(40 * t)])
+    C += rng.normal(0, 5e-5, C.shape)
+    P = C[rng.integers(0, len(C), 3000)] + rng.normal(0, 2e-3, (3000, 3))
+    d_ref, s_ref = _track_distance(P, C)
+    d_nb, s_nb = _track_distance_nb(P, C)
+    np.testing.assert_allclose(d_nb, d_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(s_nb, s_ref, rtol=0, atol=1e-15)
+    d_td, _ = tube_distance(P, C)
+    near = d_td < 1.5e-3  # within the body: the foot lies on the segments at the nearest centre
+    np.testing.assert_allclose(d_nb[near], d_td[near], rtol=0, atol=1e-12)
