@@ -27,10 +27,12 @@ match), and a learnt median background that the frames it came from match almost
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable, Mapping
 
 import cv2
 import numpy as np
+from numba import njit
 
 from pipeline.config import SegmentationConfig
 from pipeline.types import Frame, Silhouettes
@@ -220,9 +222,9 @@ def segment_one(
             thr = max(thr, float(t_otsu))
         _, raw = cv2.threshold(diff, thr, 255, cv2.THRESH_BINARY)
     H, W = raw.shape
-    _check_fraction(camera, cv2.countNonZero(raw), H * W, cfg)
+    n_raw, (x, y, w, h) = _count_box(raw)
+    _check_fraction(camera, n_raw, H * W, cfg)
     mask = np.zeros((H, W), dtype=bool)
-    x, y, w, h = cv2.boundingRect(raw)
     if w == 0 or h == 0:
         return mask, 0.0
     m = cfg.roi_margin_px + max(cfg.open_px, cfg.close_px)
@@ -242,13 +244,12 @@ def segment_one(
     if k_close is not None:
         roi = cv2.morphologyEx(roi, cv2.MORPH_CLOSE, k_close)
     # BBDT (block-based decision tree) labels 8-connected components in about half the time
-    # of OpenCV's default; the components are the same
-    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
-        roi, 8, cv2.CV_32S, cv2.CCL_BBDT
-    )
+    # of OpenCV's default; the components are the same. Their areas are counted from the
+    # labels (compiled): OpenCV's statistics cost five times the labelling itself
+    n, labels = cv2.connectedComponentsWithAlgorithm(roi, 8, cv2.CV_32S, cv2.CCL_BBDT)
     if n <= 1:
         return mask, 0.0
-    areas = stats[1:, cv2.CC_STAT_AREA]
+    areas = _label_areas(labels, n)[1:]
     order = np.argsort(areas)[::-1]
     largest = areas[order[0]]
     keep = [
@@ -272,8 +273,8 @@ def segment_one(
         if cv2.countNonZero(holes):
             hx, hy, hw, hh = cv2.boundingRect(holes)
             hbox = holes[hy : hy + hh, hx : hx + hw]
-            nh, hl, hs, _ = cv2.connectedComponentsWithStats(hbox, connectivity=4)
-            small = np.flatnonzero(hs[1:, cv2.CC_STAT_AREA] <= cfg.fill_holes_px) + 1
+            nh, hl = cv2.connectedComponents(hbox, connectivity=4)
+            small = np.flatnonzero(_label_areas(hl, nh)[1:] <= cfg.fill_holes_px) + 1
             if small.size:
                 lut = np.zeros(nh, dtype=np.uint8)
                 lut[small] = 255
@@ -317,3 +318,57 @@ def segment(
     for cam, img in images.items():
         masks[cam], quality[cam] = segment_one(img, backgrounds.get(cam), cfg, cam)
     return Silhouettes(masks=masks, quality=quality)
+
+
+# --------------------------------------------------------------------------- compiled kernels
+
+
+def _count_box(raw: np.ndarray) -> tuple[int, tuple[int, int, int, int]]:
+    """cv2.countNonZero and cv2.boundingRect of a 0/255 uint8 image, in one compiled pass
+    over it as 64-bit words where its rows allow (a third of the two OpenCV calls' time)."""
+    words_ok = raw.flags.c_contiguous and raw.shape[1] % 8 == 0 and sys.byteorder == "little"
+    if words_ok and raw.dtype == np.uint8:
+        n, x, y, w, h = _count_box_words(raw.view(np.uint64))
+        return int(n), (int(x), int(y), int(w), int(h))
+    return int(cv2.countNonZero(raw)), cv2.boundingRect(raw)
+
+
+@njit(cache=True)
+def _count_box_words(words):
+    """Count and box (x, y, w, h) of the nonzero bytes of an image viewed as (H, W / 8) uint64:
+    a row is tested a word at a time, the bytes only of its nonzero words (little-endian:
+    byte b of word q is column 8 q + b)."""
+    H, n = words.shape
+    cnt = 0
+    x0, y0, x1, y1 = 8 * n, -1, -1, -1
+    for r in range(H):
+        acc = np.uint64(0)
+        for q in range(n):
+            acc |= words[r, q]
+        if acc == 0:
+            continue
+        if y0 < 0:
+            y0 = r
+        y1 = r
+        for q in range(n):
+            x = words[r, q]
+            if x:
+                for b in range(8):
+                    if (x >> np.uint64(8 * b)) & np.uint64(0xFF):
+                        cnt += 1
+                        x0 = min(x0, 8 * q + b)
+                        x1 = max(x1, 8 * q + b)
+    if cnt == 0:
+        return 0, 0, 0, 0, 0
+    return cnt, x0, y0, x1 - x0 + 1, y1 - y0 + 1
+
+
+@njit(cache=True)
+def _label_areas(labels, n):
+    """Pixels per label (0..n-1) of a label image: the CC_STAT_AREA column of OpenCV's stats."""
+    out = np.zeros(n, dtype=np.int32)  # OpenCV's dtype: argsort's order of equal areas
+    H, W = labels.shape
+    for r in range(H):
+        for q in range(W):
+            out[labels[r, q]] += 1
+    return out

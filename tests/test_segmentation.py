@@ -193,3 +193,26 @@ def test_background_learnt_from_a_still_catheter_is_refused(tmp_path):
     fr = next(iter(rec))
     sil = segment(fr.images, model.for_frame(fr), cfg)
     assert all(sil.masks[c].sum() > 5000 for c in rec.cameras)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_count_box_and_areas_match_opencv(seed):
+    # segment_one's compiled count + box and component areas against the OpenCV calls they
+    # replace (countNonZero, boundingRect, connectedComponentsWithStats' CC_STAT_AREA)
+    from pipeline.segmentation import _count_box, _label_areas
+
+    rng = np.random.default_rng(seed)
+    for H, W in ((120, 200), (97, 64), (50, 37)):  # 37: no 64-bit rows, the OpenCV path
+        img = np.zeros((H, W), np.uint8)
+        for _ in range(rng.integers(0, 6)):
+            x, y = int(rng.integers(0, W)), int(rng.integers(0, H))
+            cv2.circle(img, (x, y), int(rng.integers(1, 15)), 255, -1)
+        specks = rng.random((H, W)) < 0.002
+        img[specks] = 255
+        n, box = _count_box(img)
+        assert n == cv2.countNonZero(img) and box == cv2.boundingRect(img)
+        for conn in (4, 8):
+            nl, labels, stats, _ = cv2.connectedComponentsWithStats(img, connectivity=conn)
+            np.testing.assert_array_equal(_label_areas(labels, nl), stats[:, cv2.CC_STAT_AREA])
+    empty = np.zeros((16, 24), np.uint8)
+    assert _count_box(empty) == (0, cv2.boundingRect(empty))
