@@ -32,12 +32,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy.linalg import solveh_banded
 from scipy.spatial import cKDTree
 
 from calibration import Camera
-from pipeline.tip import _cracks
+from pipeline.tip import _cracks, _rim_world
 from pipeline.types import Catheter
 
 
@@ -74,9 +75,19 @@ def _tangents(P: np.ndarray) -> np.ndarray:
     return T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-300)
 
 
-def _midlines(cam: Camera, mask: np.ndarray, P: np.ndarray, T: np.ndarray, r: float, gate: float):
+def _midlines(
+    cam: Camera,
+    mask: np.ndarray,
+    P: np.ndarray,
+    T: np.ndarray,
+    r: float,
+    gate: float,
+    magnet_rim_world: np.ndarray | None = None,
+):
     """Per sample: the image normal's back-projection a (N, 3) (px per m), the midline offset
-    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample)."""
+    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample).
+    ``magnet_rim_world``: the magnet's cap rims (pipeline/tip.py); outline points on or near
+    its image (within 2 px) are the magnet's, not the body's band."""
     n_s = P.shape[0]
     h_m = 1e-6
     uv_all = cam.project(np.concatenate([P, P + h_m * T]))
@@ -104,6 +115,12 @@ def _midlines(cam: Camera, mask: np.ndarray, P: np.ndarray, T: np.ndarray, r: fl
     x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
     x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
     cr = _cracks(mask, x0, y0, x1, y1)
+    if magnet_rim_world is not None and cr.shape[0]:
+        rim = cam.project(magnet_rim_world)
+        if np.all(np.isfinite(rim)):
+            hull = cv2.convexHull(rim.astype(np.float32))
+            side = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in cr])
+            cr = cr[side < -2.0]
     if cr.shape[0] == 0:
         return a, d, w
     idx_ok = np.flatnonzero(ok)
@@ -183,8 +200,15 @@ def refine_centreline(
         t_m, u_m = (np.asarray(v, dtype=np.float64) for v in magnet)
         m_prox = t_m - Lm * u_m
     body = C[s <= s_body + 1e-12]
+    if magnet is not None:
+        # the body ends where the start passes the magnet's proximal cap: a start whose length
+        # is off (a wavy carved centreline is too long) would otherwise end inside the magnet
+        body = C[: int(np.argmin(np.linalg.norm(C - m_prox, axis=1))) + 1]
     if body.shape[0] < 4:
         raise ValueError("refine_centreline: the body is shorter than 4 samples")
+    rim_world = None
+    if magnet is not None:
+        rim_world = _rim_world(t_m, u_m, float(catheter.magnet_radius_m), Lm)
     P0 = _resample(body, step_m)
     P = P0.copy()
     n = P.shape[0]
@@ -203,7 +227,9 @@ def refine_centreline(
         b = np.zeros((n, 3))
         cover = {}
         for name in names:
-            a, d, w = _midlines(cameras[name], np.asarray(masks[name], bool), P, T, r, gate)
+            a, d, w = _midlines(
+                cameras[name], np.asarray(masks[name], bool), P, T, r, gate, rim_world
+            )
             A += (w[:, None, None] * a[:, :, None]) * a[:, None, :]
             b += (w * d)[:, None] * a  # the axis' image is d px along the normal: a . dx = d
             used = w > 0
@@ -223,7 +249,12 @@ def refine_centreline(
         # hold the tangential component (the band does not observe it), weakly: the ends'
         # constraints may stretch the body
         A += 1e-3 * wt * T[:, :, None] * T[:, None, :]
-        A[0] += 1e2 * wt * np.outer(T[0], T[0])  # the base: where the fitter put it, along
+        # the base stays where the fitter put it along the body (its lateral position is
+        # measured like any sample's); the direction is a 3 mm chord, as a wandering start's
+        # local tangent would pin a lateral error in place
+        t0 = P[min(n - 1, round(3e-3 / step_m))] - P[0]
+        t0 /= np.linalg.norm(t0)
+        A[0] += 1e2 * wt * np.outer(t0, t0)
         if magnet is not None:  # the body ends at the magnet's proximal cap centre
             A[-1] += 1e2 * wt * np.eye(3)
             b[-1] += 1e2 * wt * (m_prox - P[-1])

@@ -33,7 +33,13 @@ from pipeline.centreline import CentrelineRefinement, refine_centreline
 from pipeline.config import Config
 from pipeline.estimators import build_estimators
 from pipeline.filtering import filter_cloud
-from pipeline.fitting import JointMovingAverage, fit_links, linkfit_from_centreline, with_tip
+from pipeline.fitting import (
+    JointMovingAverage,
+    fit_links,
+    linkfit_from_centreline,
+    linkfit_from_joints,
+    with_tip,
+)
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.logger.runlog import log_frame_outcome, log_run_start, versions
@@ -208,30 +214,57 @@ def refine_fit(
     timer = timer or _Timer()
     tip = cl = None
     reasons = []
-    if fitting.refine_tip:
+    cat = rec.catheter
+    has_magnet = cat.magnet_length_m > 0 and cat.magnet_radius_m > 0
+    if fitting.refine_tip and has_magnet:
         try:
             with timer("tip"):
-                tip = refine_tip(fit, masks, cameras, rec.catheter)
+                tip = refine_tip(fit, masks, cameras, cat)
         except ValueError as e:
             reasons.append(f"tip not refined: {e}")
     if fitting.refine_centreline and fit.centerline_world is not None:
-        magnet = None if tip is None else (tip.tip_world, tip.direction_world)
         try:
             with timer("centreline"):
-                cl = refine_centreline(
-                    fit.centerline_world, masks, cameras, rec.catheter, magnet=magnet
-                )
-                return (
-                    linkfit_from_centreline(cl.centerline_world, fitting, rec.T_world_base),
-                    tip,
-                    cl,
-                    reasons,
-                )
+                if tip is None and fitting.refine_tip and has_magnet:
+                    # the carved fit's magnet can start the outline fit too far off (its axis
+                    # is the body's end tangent, which the phantom bends), and another part of
+                    # the body may cross the magnet's outline: refine the body first, restart
+                    # the magnet from its end, off the body's image, then join the two
+                    cl = refine_centreline(fit.centerline_world, masks, cameras, cat)
+                    tip = _tip_off_the_body(fit, masks, cameras, cat, cl, reasons)
+                start = fit.centerline_world if cl is None else cl.centerline_world
+                magnet = None if tip is None else (tip.tip_world, tip.direction_world)
+                cl = refine_centreline(start, masks, cameras, cat, magnet=magnet)
+                fit = linkfit_from_centreline(cl.centerline_world, fitting, rec.T_world_base)
+                return fit, tip, cl, reasons
         except ValueError as e:
             reasons.append(f"centreline not refined: {e}")
     if tip is not None:
         fit = with_tip(fit, tip.tip_world, rec.T_world_base)
     return fit, tip, cl, reasons
+
+
+def _tip_off_the_body(fit, masks, cameras, cat, cl: CentrelineRefinement, reasons: list[str]):
+    """The magnet's pose fitted from the refined body's end (the magnet continues its
+    tangent), without the outline points on the body's image (all but its last stretch, which
+    joins the magnet and is handled by pipeline/tip.py); on success the earlier "tip not
+    refined" reason is withdrawn."""
+    C = cl.centerline_world
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    body = C[s <= s[-1] - cat.magnet_length_m - 2.0 * cat.magnet_radius_m]
+    # start from the refined body's end: the magnet continues its tangent
+    end = C[s <= s[-1] - cat.magnet_length_m]
+    u = end[-1] - end[-3]
+    start = linkfit_from_joints(
+        np.stack([end[-1], end[-1] + cat.magnet_length_m * u / np.linalg.norm(u)])
+    )
+    try:
+        tip = refine_tip(start, masks, cameras, cat, occluders_world=body)
+    except ValueError as e:
+        reasons.append(f"tip not refined off the body either: {e}")
+        return None
+    reasons[:] = [r for r in reasons if not r.startswith("tip not refined:")]
+    return tip
 
 
 def vision_step(frame: Frame, st: Stages) -> VisionOutput:

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from calibration import Camera
 from pipeline.types import Catheter, LinkFit
@@ -138,6 +139,23 @@ def _cracks(mask: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
     )
 
 
+def _near_body(cam: Camera, pts: np.ndarray, body_world: np.ndarray, r: float) -> np.ndarray:
+    """Which pixels (N, 2) lie on the image of a tube of radius ``r`` about ``body_world``
+    (K, 3) (within its half-width + 2 px), resampled every 0.1 mm (~1.4 px) for the test."""
+    seg = np.linalg.norm(np.diff(body_world, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    u = np.arange(0.0, s[-1] + 1e-12, 1e-4)
+    B = np.column_stack([np.interp(u, s, body_world[:, a]) for a in range(3)])
+    uv = cam.project(B)
+    ok = np.all(np.isfinite(uv), axis=1)
+    if not ok.any():
+        return np.zeros(pts.shape[0], dtype=bool)
+    f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+    half = f * r / cam.to_camera(B[ok])[:, 2]
+    d, j = cKDTree(uv[ok]).query(pts)
+    return d <= half[j] + 2.0
+
+
 def _pose(x: np.ndarray, u0: np.ndarray, e1: np.ndarray, e2: np.ndarray):
     u = u0 + x[3] * e1 + x[4] * e2
     return x[:3], u / np.linalg.norm(u)
@@ -155,6 +173,7 @@ def refine_tip(
     min_points: int = 30,
     gate_settle_m: float = 50e-6,
     max_rms_px: float = 0.6,
+    occluders_world: np.ndarray | None = None,
 ) -> TipRefinement:
     """Refine the tip (distal cap centre of the magnet) by fitting the magnet's outline.
 
@@ -166,6 +185,10 @@ def refine_tip(
     near the magnet, fewer than two cameras support the fit, or the fitted outline misfits a
     silhouette by more than ``max_rms_px`` RMS. ``gate_settle_m``: a gate is narrowed once
     the Gauss-Newton step falls below it (or after 4 iterations at it).
+    ``occluders_world``: centreline points (K, 3) m of body parts that may cross the magnet's
+    image (e.g. the refined body of :mod:`pipeline.centreline`, up to ~a magnet radius before
+    the magnet); outline points within the body's image half-width + 2 px of their image are
+    the body's, not the magnet's, and are not used.
     Example: ``refine_tip(fit, silhouettes.masks, rig.cameras, recording.catheter).tip_world``.
     """
     r = float(catheter.magnet_radius_m)
@@ -203,6 +226,8 @@ def refine_tip(
                 f"the {w}x{h} image"
             )
         c = _cracks(mask, x0, y0, x1, y1)
+        if occluders_world is not None and len(occluders_world) and c.shape[0]:
+            c = c[~_near_body(cam, c, np.asarray(occluders_world, float), catheter.body_radius_m)]
         if c.shape[0] < min_points:
             raise ValueError(
                 f"refine_tip: camera {n!r}: {c.shape[0]} outline points near the magnet "

@@ -206,18 +206,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     iou = []
 
     def chain(name):
-        ch = _Chain(_scenario(out, name, progress), config)
-        if ch.cfg.fitting.hull_slice_axis_world is None and len(ch.cams) == 2:
-            # the direction perpendicular to both viewing directions: across it the two-view
-            # hull's slices are centred on the body (FittingConfig.hull_slice_axis_world)
-            z0, z1 = (np.asarray(c.T_cam_world)[2, :3] for c in ch.cams)
-            ax = np.cross(z0, z1)
-            if np.linalg.norm(ax) > 0.5:
-                fit = ch.cfg.fitting.model_copy(
-                    update=dict(hull_slice_axis_world=tuple(ax / np.linalg.norm(ax)))
-                )
-                ch.cfg = ch.cfg.model_copy(update=dict(fitting=fit))
-        return ch
+        return _Chain(_scenario(out, name, progress), config)
 
     def account(ch, sil, carved, filt, fr):
         cat = ch.rec.catheter

@@ -1,0 +1,180 @@
+"""Centreline refinement (pipeline/centreline.py) against exact renders of known shapes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from calibration import Rig
+from pipeline.centreline import CentrelineRefinement, refine_centreline
+from pipeline.fitting import fit_circle
+from pipeline.simulate.catheter import bigmag_catheter
+from pipeline.simulate.render import Renderer
+
+RIG_PATH = Path(__file__).resolve().parents[1] / "calibration" / "rigs" / "bigmag_synthetic.yaml"
+
+
+@pytest.fixture(scope="module")
+def rig() -> Rig:
+    return Rig.load(RIG_PATH)
+
+
+def _arc(kappa: float, cat, plane_angle: float, n: int = 1001):
+    """A constant-curvature body from the origin along world +x (kappa = 0: straight) and the
+    rigid magnet straight on along its end tangent, as the simulator's rod has it."""
+    Lb = cat.body_length_m
+    s = np.linspace(0.0, cat.length_m, n)
+    normal = np.array([0.0, np.cos(plane_angle), np.sin(plane_angle)])
+    sb = np.minimum(s, Lb)
+    if kappa == 0:
+        x, d = sb, np.zeros_like(s)
+        tx, td = 1.0, 0.0
+    else:
+        x, d = np.sin(kappa * sb) / kappa, (1 - np.cos(kappa * sb)) / kappa
+        tx, td = np.cos(kappa * Lb), np.sin(kappa * Lb)
+    pts = x[:, None] * np.array([1.0, 0, 0]) + d[:, None] * normal
+    beyond = np.maximum(s - Lb, 0.0)[:, None]
+    return s, pts + beyond * (tx * np.array([1.0, 0, 0]) + td * normal)
+
+
+def _distance(truth: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance (m) of points to the truth polyline (densely resampled)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    u = np.linspace(0.0, s[-1], 50001)
+    dense = np.column_stack([np.interp(u, s, truth[:, a]) for a in range(3)])
+    return cKDTree(dense).query(points)[0]
+
+
+def _carved_like(pts: np.ndarray, s: np.ndarray, rng, amplitude_m: float) -> np.ndarray:
+    """The truth with a carved fit's kind of error: a slowly varying wander across the body
+    (periods of 3-9 mm, as voxel aliasing leaves) of ``amplitude_m``, sampled every 0.5 mm."""
+    keep = np.round(np.linspace(0, s.size - 1, int(s[-1] / 0.5e-3) + 1)).astype(int)
+    P, sk = pts[keep].copy(), s[keep]
+    wander = np.zeros_like(P)
+    for period in (3e-3, 5e-3, 9e-3):
+        phase = rng.uniform(0, 2 * np.pi, 3)
+        wander += np.sin(2 * np.pi * sk[:, None] / period + phase) / 3
+    # across the body only: the silhouettes do not observe a shift along it (the fitter's
+    # arc-length placement of the base is kept)
+    T = np.gradient(P, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    wander -= np.einsum("ij,ij->i", wander, T)[:, None] * T
+    return P + amplitude_m * wander
+
+
+def _magnet_pose(pts: np.ndarray, s: np.ndarray, cat):
+    i0 = int(np.searchsorted(s, cat.length_m - cat.magnet_length_m))
+    u = pts[-1] - pts[i0]
+    return pts[-1], u / np.linalg.norm(u)
+
+
+@pytest.mark.parametrize(
+    ("kappa", "plane_angle"),
+    [(0.0, 0.0), (20.0, 0.3), (23.8, 1.57), (35.0, 1.2), (25.0, -2.0), (45.0, -0.7)],
+)
+def test_exact_masks_recover_the_body(rig, kappa, plane_angle):
+    """Exact silhouettes: from a start wandering 0.2 mm about the truth, the refined body is
+    within 10 um on average and 60 um everywhere (measured: 3.5-8.4 um mean, 18-43 um max,
+    the largest where the magnet hides the body's last millimetres in one view), and the
+    radius of a circle through it within 0.1 %."""
+    cat = bigmag_catheter()
+    s, pts = _arc(kappa, cat, plane_angle)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(int(10 * kappa) + 3), 0.2e-3)
+    res = refine_centreline(start, masks, rig.cameras, cat, magnet=_magnet_pose(pts, s, cat))
+    assert isinstance(res, CentrelineRefinement)
+    C = res.centerline_world
+    sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    body = C[sc <= sc[-1] - cat.magnet_length_m]
+    err_before = _distance(pts, start[:-12])
+    err = _distance(pts, body)
+    print(
+        f"kappa {kappa}: body error {1e6 * err.mean():.1f} um mean, {1e6 * err.max():.1f} max "
+        f"(start {1e6 * err_before.mean():.0f} um)"
+    )
+    assert err.mean() < 10e-6
+    assert err.max() < 60e-6
+    # the output ends at the magnet's tip and its length is the catheter's within 0.1 mm
+    assert np.linalg.norm(C[-1] - pts[-1]) < 1e-9
+    assert abs(sc[-1] - cat.length_m) < 0.1e-3
+    if kappa > 0:
+        r = fit_circle(body[2:-2])[2]
+        assert abs(r * kappa - 1.0) < 1e-3, f"radius off by {100 * (r * kappa - 1):.3f} %"
+    for name in rig.names:
+        assert res.coverage[name] > 0.5
+        assert res.rms_px[name] < 0.3
+
+
+def test_without_the_magnet_pose_the_input_tail_is_kept(rig):
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(1), 0.1e-3)
+    res = refine_centreline(start, masks, rig.cameras, cat)
+    C = res.centerline_world
+    s_in = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(start, axis=0), axis=1))])
+    tail = start[s_in > s_in[-1] - cat.magnet_length_m + 1e-12]
+    np.testing.assert_array_equal(C[-tail.shape[0] :], tail)
+    sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    body = C[sc <= sc[-1] - cat.magnet_length_m - 2e-3]  # the unjoined end is left alone
+    assert _distance(pts, body).mean() < 10e-6
+
+
+@pytest.mark.parametrize("angle_deg", [90.0, 35.0])
+def test_a_crossing_wire_does_not_pull_the_body(rig, angle_deg):
+    """Another body (a 2 mm wire) crosses the catheter's image in the top view, as a helix's
+    branch crosses itself: where the band is interrupted or widened the samples are not
+    measured, so the body stays on the truth (measured: 4-6 um mean, 25-35 um max, against
+    >= 0.2 mm if the crossing's outline were taken for the band's)."""
+    import cv2
+
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = dict(Renderer(rig, cat).masks(pts, s_m=s))
+    cam = rig.cameras["top"]
+    mid = cam.project(pts[s.size // 2][None])[0]
+    width_px = (
+        2
+        * 0.5
+        * (cam.K[0, 0] + cam.K[1, 1])
+        * cat.body_radius_m
+        / cam.to_camera(pts[s.size // 2][None])[0, 2]
+    )
+    t = cam.project(pts[s.size // 2 + 5][None])[0] - mid
+    a = np.radians(angle_deg)
+    d = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ (t / np.linalg.norm(t))
+    top = masks["top"].astype(np.uint8)
+    p0, p1 = (mid - 200 * d).round().astype(int), (mid + 200 * d).round().astype(int)
+    cv2.line(top, tuple(map(int, p0)), tuple(map(int, p1)), 1, round(float(width_px)))
+    masks["top"] = top.astype(bool)
+    start = _carved_like(pts, s, np.random.default_rng(5), 0.15e-3)
+    res = refine_centreline(start, masks, rig.cameras, cat, magnet=_magnet_pose(pts, s, cat))
+    C = res.centerline_world
+    sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    body = C[sc <= sc[-1] - cat.magnet_length_m]
+    err = _distance(pts, body)
+    print(f"crossing at {angle_deg} deg: {1e6 * err.mean():.1f} um mean, {1e6 * err.max():.1f} max")
+    assert err.mean() < 10e-6
+    assert err.max() < 60e-6
+
+
+def test_bad_input_raises(rig):
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(0), 0.1e-3)
+    with pytest.raises(ValueError, match="two cameras"):
+        refine_centreline(start, {"top": masks["top"]}, rig.cameras, cat)
+    empty = {n: np.zeros_like(m) for n, m in masks.items()}
+    with pytest.raises(ValueError, match="too little of the body"):
+        refine_centreline(start, empty, rig.cameras, cat)
+    bad = start.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        refine_centreline(bad, masks, rig.cameras, cat)
+    # a centreline 20 mm to the side: no band where the body is supposed to be
+    with pytest.raises(ValueError, match="too little of the body"):
+        refine_centreline(start + np.array([0.0, 0.02, 0.0]), masks, rig.cameras, cat)
