@@ -215,6 +215,17 @@ def _project(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangents: np.nda
     return s[j] + a, d, j
 
 
+def _project_nb(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangents: np.ndarray):
+    """:func:`_project` with the nearest samples from :func:`_nearest_sample_nb` (the same
+    ones) and the same arithmetic after it, so the same results to the bit."""
+    j = _nearest_sample_nb(np.ascontiguousarray(P), np.ascontiguousarray(samples))
+    r = P - samples[j]
+    tj = tangents[j]
+    a = np.einsum("ij,ij->i", r, tj)
+    d = np.linalg.norm(r - a[:, None] * tj, axis=1)
+    return s[j] + a, d, j
+
+
 def _local_quadratic(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: float, h: float):
     """Centreline samples c(s_k), s_k = lo..hi, by tricube-weighted local quadratic regression.
 
@@ -226,6 +237,18 @@ def _local_quadratic(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: f
     than ``h`` to an end use the polynomial of the nearest two-sided window (a one-sided
     quadratic is unstable).
     """
+    return _local_quadratic_from(_lq_bins, s, P, lo, hi, step, h)
+
+
+def _local_quadratic_nb(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: float, h: float):
+    """:func:`_local_quadratic` with the binning pass compiled (:func:`_lq_bins_nb`: 14
+    bincounts and their products in one pass). The sums are accumulated in the same order, so
+    the fit is the same to the bit: the fitter's end detection counts points in bins, and a
+    carved cloud's arc lengths sit on its grid, so a last-bit change can move a bin edge."""
+    return _local_quadratic_from(_lq_bins_nb, s, P, lo, hi, step, h)
+
+
+def _local_quadratic_from(bins, s, P, lo, hi, step, h):
     nk = max(2, int(np.ceil((hi - lo) / step)) + 1)
     knots = np.linspace(lo, hi, nk)
     step = knots[1] - knots[0]
@@ -233,23 +256,8 @@ def _local_quadratic(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: f
     db = step / sub
     W = max(2, int(np.ceil(h / db)))
     h = W * db
-    ib = np.rint((s - lo) / db).astype(np.int64)
     last = (nk - 1) * sub
-    sel = (ib >= -W) & (ib <= last + W)
-    e = s[sel] - (lo + ib[sel] * db)
-    ib = ib[sel] + W
-    nb = last + 2 * W + 1
-    Ps = P[sel]
-    e2 = e * e  # powers by products: float ** int goes through pow() per element
-    ep = [np.ones_like(e), e, e2, e2 * e, e2 * e2]
-    S = np.stack([np.bincount(ib, ep[j], nb) for j in range(5)], axis=1)  # (nb, 5)
-    T = np.stack(
-        [
-            np.stack([np.bincount(ib, Ps[:, a] * ep[j], nb) for a in range(3)], axis=1)
-            for j in range(3)
-        ],
-        axis=1,
-    )  # (nb, 3 powers, 3 axes)
+    S, T = bins(s, P, float(lo), float(db), W, last)
     o = np.arange(-W, W + 1)
     d = o * db
     w = np.clip(1.0 - np.abs(d / h) ** 3, 0.0, None) ** 3
@@ -274,6 +282,36 @@ def _local_quadratic(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: f
     beta = np.full((nk, 3, 3), np.nan)
     if ok.any():
         beta[ok] = np.linalg.solve(G[ok], rhs[ok])
+    return _local_quadratic_curve(knots, beta, ok, step, h)
+
+
+def _lq_bins(s, P, lo, db, W, last):
+    """Per-bin sums of e^j (j < 5) and of the points times e^j (j < 3), e the offset from the
+    bin centre: S (nb, 5), T (nb, 3 powers, 3 axes)."""
+    ib = np.rint((s - lo) / db).astype(np.int64)
+    sel = (ib >= -W) & (ib <= last + W)
+    e = s[sel] - (lo + ib[sel] * db)
+    ib = ib[sel] + W
+    nb = last + 2 * W + 1
+    Ps = P[sel]
+    e2 = e * e  # powers by products: float ** int goes through pow() per element
+    ep = [np.ones_like(e), e, e2, e2 * e, e2 * e2]
+    S = np.stack([np.bincount(ib, ep[j], nb) for j in range(5)], axis=1)  # (nb, 5)
+    T = np.stack(
+        [
+            np.stack([np.bincount(ib, Ps[:, a] * ep[j], nb) for a in range(3)], axis=1)
+            for j in range(3)
+        ],
+        axis=1,
+    )  # (nb, 3 powers, 3 axes)
+    return S, T
+
+
+def _local_quadratic_curve(knots, beta, ok, step, h):
+    """Centreline and unit tangents at the knots from the windows' quadratics ``beta``
+    (nk, power, axis) where ``ok``: near the ends and where a window failed, the nearest
+    two-sided window's polynomial, or an interpolation farther than a bandwidth from one."""
+    nk = knots.size
     good = np.flatnonzero(ok)
     if good.size < 1:
         raise ValueError("too few points along the centreline for a local fit")
@@ -849,7 +887,7 @@ def fit_links(
             raise ValueError(
                 f"the cloud is only {1e3 * (hi - lo):.2f} mm long along its centreline"
             )
-        knots, C, D = _local_quadratic(
+        knots, C, D = _local_quadratic_nb(
             s[keep], P[keep], lo, hi, cfg.centreline_step_m, cfg.bandwidth_m
         )
         samples, s_smp, tng = _samples(knots, C, D, cfg.centreline_step_m / 2, ext)
@@ -908,14 +946,14 @@ def fit_links(
     if known_len:
         s1 = s0 + catheter.length_m
     h = cfg.bandwidth_m
-    knots, C, D = _local_quadratic(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
+    knots, C, D = _local_quadratic_nb(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
     # tight bends: the fourth-order smoothing bias grows as (kappa h)^4; narrow the window
     # where the shape needs it (a radius under 2.5 bandwidths), at the price of more noise
     turn = np.arccos(np.clip(np.einsum("ij,ij->i", D[:-1], D[1:]), -1, 1))
     k_max = np.percentile(turn / np.maximum(np.diff(knots), 1e-12), 90) if turn.size else 0.0
     if k_max * h > 0.4:
         h = max(0.5 * h, 0.4 / k_max)
-        knots, C, D = _local_quadratic(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
+        knots, C, D = _local_quadratic_nb(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
     if cfg.hull_slice_axis_world is not None:
         C = _hull_slice_centres(
             P[keep],
@@ -1321,15 +1359,16 @@ def _nb_circle_gauss_newton(x, y, cx, cy, r):
 
 
 @njit(cache=True)
-def _project_nb(P, samples, s, tangents):
-    """:func:`_project` compiled: the nearest sample by a search pruned with block bounds.
+def _nearest_sample_nb(P, samples):
+    """Index of the nearest sample of every point (a KD-tree query), by a search pruned with
+    block bounds.
 
     The samples are cut into runs of 8, each with a centre and a radius; no sample of a run is
     nearer to a point than |p - centre| - radius, so a run whose bound exceeds the best
     distance so far is skipped whole. The search starts from the previous point's nearest
     sample (carved points come in grid order), so most runs fall at the bound test. The
     nearest sample is the exact one (ties: the lowest index), as a KD-tree's, without its
-    build and Python-level query (~1.2 ms per call for 4k points).
+    build and query (~1 ms for 4k points).
     """
     n, m = P.shape[0], samples.shape[0]
     B = 8
@@ -1351,8 +1390,6 @@ def _project_nb(P, samples, s, tangents):
             r2 = max(r2, e0 * e0 + e1 * e1 + e2 * e2)
         # a margin far above sqrt's rounding: a skipped run is strictly farther than the best
         rad[b] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-15
-    s_out = np.empty(n)
-    d_out = np.empty(n)
     j_out = np.empty(n, dtype=np.int64)
     bj = 0
     for i in range(n):
@@ -1371,11 +1408,33 @@ def _project_nb(P, samples, s, tangents):
                 if d2 < best2 or (d2 == best2 and k < bj):  # ties: the lowest index
                     best2, bj = d2, k
                     best = np.sqrt(best2) * (1.0 + 1e-12)
-        r0, r1, r2 = p0 - samples[bj, 0], p1 - samples[bj, 1], p2 - samples[bj, 2]
-        t0, t1, t2 = tangents[bj, 0], tangents[bj, 1], tangents[bj, 2]
-        a = r0 * t0 + r1 * t1 + r2 * t2
-        q0, q1, q2 = r0 - a * t0, r1 - a * t1, r2 - a * t2
-        s_out[i] = s[bj] + a
-        d_out[i] = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
         j_out[i] = bj
-    return s_out, d_out, j_out
+    return j_out
+
+
+@njit(cache=True)
+def _lq_bins_nb(s, P, lo, db, W, last):
+    """:func:`_lq_bins` in one pass: the same products, summed in the same (point) order as
+    np.bincount, so the sums are identical."""
+    nb = last + 2 * W + 1
+    S = np.zeros((nb, 5))
+    T = np.zeros((nb, 3, 3))
+    for i in range(s.size):
+        ib = np.int64(np.rint((s[i] - lo) / db))
+        if ib < -W or ib > last + W:
+            continue
+        e = s[i] - (lo + ib * db)
+        b = ib + W
+        e2 = e * e
+        e3 = e2 * e
+        S[b, 0] += 1.0
+        S[b, 1] += e
+        S[b, 2] += e2
+        S[b, 3] += e3
+        S[b, 4] += e2 * e2
+        for a in range(3):
+            x = P[i, a]
+            T[b, 0, a] += x * 1.0
+            T[b, 1, a] += x * e
+            T[b, 2, a] += x * e2
+    return S, T

@@ -291,6 +291,28 @@ def test_compiled_projection_matches_kdtree_reference(seed):
     P = np.vstack([P, rng.uniform(-0.03, 0.03, (200, 3))])  # far from the curve, any order
     s_ref, d_ref, j_ref = _project(P, samples, s_smp, tng)
     s_nb, d_nb, j_nb = _project_nb(P, samples, s_smp, tng)
+    # the same nearest samples and the same arithmetic after them: equal to the bit (the
+    # fitter's end detection counts grid-quantised arc lengths in bins, so a last-bit change
+    # can move a bin edge)
     np.testing.assert_array_equal(j_nb, j_ref)
-    np.testing.assert_allclose(s_nb, s_ref, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(d_nb, d_ref, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(s_nb, s_ref)
+    np.testing.assert_array_equal(d_nb, d_ref)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
+    # fit_links' local quadratic bins the points in one compiled pass; the bincount version
+    # (_local_quadratic) is its reference, equal to the bit, on a noisy bent tube whose arc
+    # lengths run past both ends of the knot range
+    from pipeline.fitting import _local_quadratic, _local_quadratic_nb
+
+    s, C = planar_centerline([(0.02, 0.0), (0.03, 40.0)], plane_deg=30.0)
+    P = tube_cloud(s, C, lambda s: np.full_like(s, R_BODY), 3e-4, seed=seed)
+    rng = np.random.default_rng(seed)
+    s_pts = P[:, 0] + rng.normal(0, 2e-4, len(P))  # a rough arc-length coordinate
+    lo, hi = 0.002 + 1e-3 * seed, 0.045
+    for h in (0.003, 0.0015):
+        ref = _local_quadratic(s_pts, P, lo, hi, 5e-4, h)
+        got = _local_quadratic_nb(s_pts, P, lo, hi, 5e-4, h)
+        for a, b in zip(ref, got, strict=True):
+            np.testing.assert_array_equal(a, b)
