@@ -75,19 +75,54 @@ def _tangents(P: np.ndarray) -> np.ndarray:
     return T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-300)
 
 
-def _midlines(
+def _outline(
     cam: Camera,
     mask: np.ndarray,
     P: np.ndarray,
-    T: np.ndarray,
-    r: float,
-    gate: float,
+    reach_px: float,
     magnet_rim_world: np.ndarray | None = None,
+) -> np.ndarray:
+    """The mask's crack points (N, 2) px within ``reach_px`` of the samples' image box, less
+    those on or within 2 px of the magnet's image (``magnet_rim_world``: its cap rims,
+    pipeline/tip.py), whose outline is not the body's band. Taken once per refinement."""
+    uv = cam.project(P)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    H, W = mask.shape[:2]
+    if uv.shape[0] == 0:
+        return np.zeros((0, 2))
+    lo = np.floor(uv.min(axis=0) - reach_px).astype(int)
+    hi = np.ceil(uv.max(axis=0) + reach_px).astype(int)
+    cr = _cracks(
+        mask, max(int(lo[0]), 0), max(int(lo[1]), 0), min(int(hi[0]), W), min(int(hi[1]), H)
+    )
+    if magnet_rim_world is None or cr.shape[0] == 0:
+        return cr
+    rim = cam.project(magnet_rim_world)
+    if not np.all(np.isfinite(rim)):
+        return cr
+    hull = cv2.convexHull(rim.astype(np.float32)).reshape(-1, 2)
+    margin = 3
+    b0 = np.floor(hull.min(axis=0)).astype(int) - margin
+    b1 = np.ceil(hull.max(axis=0)).astype(int) + margin + 1
+    # the hull rasterised (1/16 px vertices) and grown by 2 px, looked up at the cracks
+    box = np.zeros((b1[1] - b0[1], b1[0] - b0[0]), dtype=np.uint8)
+    cv2.fillConvexPoly(box, np.round((hull - b0) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+    box = cv2.dilate(box, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    ij = np.floor(cr - b0).astype(int)
+    inside = (
+        (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < box.shape[1]) & (ij[:, 1] < box.shape[0])
+    )
+    on = np.zeros(cr.shape[0], dtype=bool)
+    on[inside] = box[ij[inside, 1], ij[inside, 0]] > 0
+    return cr[~on]
+
+
+def _midlines(
+    cam: Camera, cr: np.ndarray, shape, P: np.ndarray, T: np.ndarray, r: float, gate: float
 ):
     """Per sample: the image normal's back-projection a (N, 3) (px per m), the midline offset
-    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample).
-    ``magnet_rim_world``: the magnet's cap rims (pipeline/tip.py); outline points on or near
-    its image (within 2 px) are the magnet's, not the body's band."""
+    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample), from
+    the outline's crack points ``cr`` (N, 2) of an image of ``shape``."""
     n_s = P.shape[0]
     h_m = 1e-6
     uv_all = cam.project(np.concatenate([P, P + h_m * T]))
@@ -96,7 +131,7 @@ def _midlines(
     d = np.zeros(n_s)
     w = np.zeros(n_s)
     ok = np.all(np.isfinite(uv), axis=1)
-    H, W = mask.shape[:2]
+    H, W = shape[:2]
     z = cam.to_camera(P)[:, 2]
     f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
     half_px = f * r / np.maximum(z, 1e-9)  # the tube's half-width in the image
@@ -105,24 +140,11 @@ def _midlines(
     # a tube seen within ~17 deg of end-on has no band to take a midline across
     ok &= tau_len > 0.3 * f / np.maximum(z, 1e-9)
     ok &= (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
-    if ok.sum() < 2:
+    if ok.sum() < 2 or cr.shape[0] == 0:
         return a, d, w
     tau = tau / np.maximum(tau_len[:, None], 1e-300)
     nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
     reach = float(half_px[ok].max()) + gate + 2.0
-    lo = np.floor(uv[ok].min(axis=0) - reach).astype(int)
-    hi = np.ceil(uv[ok].max(axis=0) + reach).astype(int)
-    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
-    cr = _cracks(mask, x0, y0, x1, y1)
-    if magnet_rim_world is not None and cr.shape[0]:
-        rim = cam.project(magnet_rim_world)
-        if np.all(np.isfinite(rim)):
-            hull = cv2.convexHull(rim.astype(np.float32))
-            side = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), True) for x, y in cr])
-            cr = cr[side < -2.0]
-    if cr.shape[0] == 0:
-        return a, d, w
     idx_ok = np.flatnonzero(ok)
     dist, j = cKDTree(uv[idx_ok]).query(cr, distance_upper_bound=reach)
     sel = np.isfinite(dist)
@@ -211,6 +233,16 @@ def refine_centreline(
         rim_world = _rim_world(t_m, u_m, float(catheter.magnet_radius_m), Lm)
     P0 = _resample(body, step_m)
     P = P0.copy()
+    # the outline once: its points within reach of the start (the body's half-width, the
+    # widest gate and ~0.5 mm of motion)
+    outline, shape = {}, {}
+    for name in names:
+        cam, mask = cameras[name], np.asarray(masks[name], bool)
+        f_px = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        z_min = float(np.min(cam.to_camera(P0)[:, 2]))
+        reach = f_px * (catheter.body_radius_m + 0.5e-3) / max(z_min, 1e-9) + max(gate_px)
+        outline[name] = _outline(cam, mask, P0, reach, rim_world)
+        shape[name] = mask.shape
     n = P.shape[0]
     r = float(catheter.body_radius_m)
     # second differences (n - 2, n) of the correction field, per coordinate
@@ -227,9 +259,7 @@ def refine_centreline(
         b = np.zeros((n, 3))
         cover = {}
         for name in names:
-            a, d, w = _midlines(
-                cameras[name], np.asarray(masks[name], bool), P, T, r, gate, rim_world
-            )
+            a, d, w = _midlines(cameras[name], outline[name], shape[name], P, T, r, gate)
             A += (w[:, None, None] * a[:, :, None]) * a[:, None, :]
             b += (w * d)[:, None] * a  # the axis' image is d px along the normal: a . dx = d
             used = w > 0
