@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from pipeline.config import FilteringConfig
+from pipeline.fitting import _nearest_sample_nb
 from pipeline.types import Catheter, Cloud
 
 _T_DEFAULT = np.array([[0.0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])
@@ -140,9 +141,16 @@ def _components(ijk: np.ndarray, block: int = 1) -> np.ndarray:
     """Labels (0..n-1) of the 26-connected components of voxels ``ijk`` (N, 3).
 
     ``block`` > 1 labels blocks of block^3 voxels instead, which joins pieces separated by gaps
-    of up to ``block`` voxels. scipy.ndimage.label on the dense sub-box that holds the cloud:
-    a few hundred thousand cells, ~1 ms, against ~12 ms for a KD-tree's neighbour statistics.
+    of up to ``block`` voxels. Union-find over the occupied cells (:func:`_components_nb`,
+    ~0.1 ms for 4k voxels); labels numbered as scipy.ndimage.label numbers them on the dense
+    sub-box that holds the cloud (:func:`_components_dense`, the reference, ~0.6 ms).
     """
+    q = (ijk - ijk.min(axis=0)) // block
+    return _components_nb(np.ascontiguousarray(q, dtype=np.int64))
+
+
+def _components_dense(ijk: np.ndarray, block: int = 1) -> np.ndarray:
+    """:func:`_components` by scipy.ndimage.label on the dense sub-box (the reference)."""
     q = (ijk - ijk.min(axis=0)) // block
     occ = np.zeros(tuple(q.max(axis=0) + 1), dtype=bool)
     occ[q[:, 0], q[:, 1], q[:, 2]] = True
@@ -662,8 +670,7 @@ def _track_centreline_nb(
 
 @njit(cache=True)
 def _track_distance_nb(P, C):
-    """:func:`_track_distance` compiled: the nearest centre by a scan (a track has a few dozen
-    centres; ties: the lowest index, as the foot point search needs only one of them)."""
+    """:func:`_track_distance` compiled, the nearest centres by the fitter's pruned search."""
     n, m = P.shape[0], C.shape[0]
     ns = m - 1
     seg = np.empty((ns, 3))
@@ -676,15 +683,10 @@ def _track_distance_nb(P, C):
         cum[k + 1] = cum[k] + math.sqrt(L2[k])
     best_d = np.empty(n)
     best_s = np.empty(n)
+    nearest = _nearest_sample_nb(P, C)
     for i in range(n):
         p0, p1, p2 = P[i, 0], P[i, 1], P[i, 2]
-        j = 0
-        b2 = np.inf
-        for k in range(m):
-            e0, e1, e2 = p0 - C[k, 0], p1 - C[k, 1], p2 - C[k, 2]
-            d2 = e0 * e0 + e1 * e1 + e2 * e2
-            if d2 < b2:
-                b2, j = d2, k
+        j = nearest[i]
         bd, bs = np.inf, 0.0
         for k in (max(j - 1, 0), min(j, ns - 1)):
             r0, r1, r2 = p0 - C[k, 0], p1 - C[k, 1], p2 - C[k, 2]
@@ -697,3 +699,69 @@ def _track_distance_nb(P, C):
         best_d[i] = bd
         best_s[i] = bs
     return best_d, best_s
+
+
+@njit(cache=True)
+def _uf_root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def _components_nb(q):
+    """26-connected components of the cells ``q`` (N, 3), non-negative: labels 0..n-1 of the
+    points, numbered in raster (C) order of each component's first cell in the dense box, as
+    scipy.ndimage.label numbers them. Union-find over the occupied cells: a dense int32 index
+    of the box, the 13 neighbours ahead in raster order."""
+    n = q.shape[0]
+    d0 = d1 = d2 = 0
+    for i in range(n):
+        d0, d1, d2 = max(d0, q[i, 0] + 1), max(d1, q[i, 1] + 1), max(d2, q[i, 2] + 1)
+    index = np.full(d0 * d1 * d2, -1, dtype=np.int32)
+    cell_of = np.empty(n, dtype=np.int64)
+    flat_of = np.empty(n, dtype=np.int64)  # flat index of each occupied cell
+    n_cells = 0
+    for i in range(n):
+        f = (q[i, 0] * d1 + q[i, 1]) * d2 + q[i, 2]
+        if index[f] < 0:
+            index[f] = n_cells
+            flat_of[n_cells] = f
+            n_cells += 1
+        cell_of[i] = index[f]
+    parent = np.arange(n_cells)
+    for c in range(n_cells):
+        f = flat_of[c]
+        a, r = divmod(f, d1 * d2)
+        b, z = divmod(r, d2)
+        for da in range(0, 2):
+            if a + da >= d0:
+                continue
+            for db in range(-1, 2):
+                if b + db < 0 or b + db >= d1:
+                    continue
+                for dz in range(-1, 2):
+                    if da == 0 and (db < 0 or (db == 0 and dz <= 0)):
+                        continue  # behind in raster order (or itself): seen from the other side
+                    if z + dz < 0 or z + dz >= d2:
+                        continue
+                    o = index[((a + da) * d1 + b + db) * d2 + z + dz]
+                    if o >= 0:
+                        ra, rb = _uf_root(parent, c), _uf_root(parent, o)
+                        if ra != rb:
+                            parent[max(ra, rb)] = min(ra, rb)
+    # number the components by their first cell in raster order
+    first = np.full(n_cells, np.iinfo(np.int64).max, dtype=np.int64)
+    for c in range(n_cells):
+        rc = _uf_root(parent, c)
+        first[rc] = min(first[rc], flat_of[c])
+    roots = np.flatnonzero(first < np.iinfo(np.int64).max)
+    order = np.argsort(first[roots])
+    label_of_root = np.empty(n_cells, dtype=np.int64)
+    for k in range(order.size):
+        label_of_root[roots[order[k]]] = k
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        out[i] = label_of_root[_uf_root(parent, cell_of[i])]
+    return out

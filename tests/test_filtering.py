@@ -251,3 +251,17 @@ def test_compiled_track_distance_matches_references(seed):
     d_td, _ = tube_distance(P, C)
     near = d_td < 1.5e-3  # within the body: the foot lies on the segments at the nearest centre
     np.testing.assert_allclose(d_nb[near], d_td[near], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("block", [1, 2, 3])
+def test_compiled_components_equal_ndimage_labels(block):
+    # _components (compiled union-find) against scipy.ndimage.label on the dense box
+    # (_components_dense): the same labels, numbered alike, with repeated voxels and an
+    # offset grid
+    from pipeline.filtering import _components_dense
+
+    rng = np.random.default_rng(block)
+    for _ in range(30):
+        n, size = int(rng.integers(1, 2500)), int(rng.integers(2, 30))
+        ijk = rng.integers(0, size, (n, 3)) + rng.integers(-40, 40, 3)
+        np.testing.assert_array_equal(_components(ijk, block), _components_dense(ijk, block))
