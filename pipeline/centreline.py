@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 from scipy.linalg import solveh_banded
 from scipy.spatial import cKDTree
 
@@ -125,8 +126,11 @@ def _midlines(
     the outline's crack points ``cr`` (N, 2) of an image of ``shape``."""
     n_s = P.shape[0]
     h_m = 1e-6
-    uv_all = cam.project(np.concatenate([P, P + h_m * T]))
-    uv, uv_t = uv_all[:n_s], uv_all[n_s:]
+    # one projection for the samples, their tangents and the Jacobian's differences
+    uv_all = cam.project(np.concatenate([P, P + h_m * T, *(P + e for e in h_m * np.eye(3))]))
+    uv, uv_t = uv_all[:n_s], uv_all[n_s : 2 * n_s]
+    # d pixel / d point (n, 2, 3), forward differences
+    Jp = (uv_all[2 * n_s :].reshape(3, n_s, 2) - uv).transpose(1, 2, 0) / h_m
     a = np.zeros((n_s, 3))
     d = np.zeros(n_s)
     w = np.zeros(n_s)
@@ -145,26 +149,19 @@ def _midlines(
     tau = tau / np.maximum(tau_len[:, None], 1e-300)
     nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
     reach = float(half_px[ok].max()) + gate + 2.0
-    idx_ok = np.flatnonzero(ok)
-    dist, j = cKDTree(uv[idx_ok]).query(cr, distance_upper_bound=reach)
-    sel = np.isfinite(dist)
-    cr, j = cr[sel], idx_ok[j[sel]]
-    rel = cr - uv[j]
-    along = np.einsum("ij,ij->i", rel, tau[j])
-    off = np.einsum("ij,ij->i", rel, nrm[j])
-    # the sample's slab across the band, and points near the expected edges only
+    # the sample's slab across the band
     spacing = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     slab = 0.75 * np.median(spacing[np.isfinite(spacing)]) if spacing.size else 1.0
-    keep = (np.abs(along) <= slab) & (np.abs(np.abs(off) - half_px[j]) <= gate)
-    # the base's slab reaches past the body's end face (whose outline is not the band's) and
-    # the rest is half a slab: it is continued from its neighbours instead
-    keep &= j != 0
-    j, off = j[keep], off[keep]
-    plus = off > 0
-    cnt_p = np.bincount(j[plus], minlength=n_s)
-    cnt_m = np.bincount(j[~plus], minlength=n_s)
-    sum_p = np.bincount(j[plus], weights=off[plus], minlength=n_s)
-    sum_m = np.bincount(j[~plus], weights=off[~plus], minlength=n_s)
+    cnt_p, cnt_m, sum_p, sum_m = _band_sums(
+        np.ascontiguousarray(cr, dtype=np.float64),
+        np.ascontiguousarray(np.where(ok[:, None], uv, 0.0)),
+        np.ascontiguousarray(tau),
+        half_px,
+        ok,
+        float(gate),
+        float(slab),
+        reach,
+    )
     both = ok & (cnt_p >= 2) & (cnt_m >= 2)
     mean_p = np.where(both, sum_p / np.maximum(cnt_p, 1), 0.0)
     mean_m = np.where(both, sum_m / np.maximum(cnt_m, 1), 0.0)
@@ -176,11 +173,7 @@ def _midlines(
     var = 0.09 / 4 * (1 / np.maximum(cnt_p, 1) + 1 / np.maximum(cnt_m, 1))
     w[both] = 1.0 / (var[both] + 0.01)  # floor: ~0.1 px of model error per sample
     # d(offset)/d(point): the image normal through the projection's Jacobian
-    hx = h_m * np.eye(3)
-    Pk = P[both]
-    uvk = uv[both]
-    J = np.stack([(cam.project(Pk + hx[i]) - uvk) / h_m for i in range(3)], axis=2)  # (n, 2, 3)
-    a[both] = np.einsum("ni,nij->nj", nrm[both], J)
+    a[both] = np.einsum("ni,nij->nj", nrm[both], Jp[both])
     return a, d, w
 
 
@@ -245,10 +238,13 @@ def refine_centreline(
         shape[name] = mask.shape
     n = P.shape[0]
     r = float(catheter.body_radius_m)
-    # second differences (n - 2, n) of the correction field, per coordinate
-    D2 = np.zeros((n - 2, n))
-    i = np.arange(n - 2)
-    D2[i, i], D2[i, i + 1], D2[i, i + 2] = 1.0, -2.0, 1.0
+    # D2^T D2 of the second differences (n - 2, n), the same for each coordinate: written out
+    # (pentadiagonal) rather than as a product, as small BLAS calls cost more than they do
+    D2tD2 = np.zeros((n, n))
+    for k, c in enumerate((1.0, -2.0, 1.0)):
+        for m, e in enumerate((1.0, -2.0, 1.0)):
+            i = np.arange(n - 2)
+            np.add.at(D2tD2, (i + k, i + m), c * e)
     stats: dict[str, tuple[float, float]] = {}
     it = 0
     for it in range(1, iterations + 1):
@@ -290,8 +286,8 @@ def refine_centreline(
             b[-1] += 1e2 * wt * (m_prox - P[-1])
         lam = wt * (smooth_length_m / step_m) ** 4
         M = np.zeros((3 * n, 3 * n))
-        for k in range(n):
-            M[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] = A[k]
+        blk = 3 * np.arange(n)[:, None, None] + np.arange(3)
+        M[blk, blk.transpose(0, 2, 1)] = A
         if magnet is not None:
             # ... along the magnet's axis (the magnet is bonded to the body: the tangent is
             # continuous): (I - u u^T)(P[-1] - P[-2]) = 0, a penalty on the last difference
@@ -304,7 +300,7 @@ def refine_centreline(
             M[i2, i1] -= Q
             b[-1] -= Q @ e
             b[-2] += Q @ e
-        S = lam * (D2.T @ D2)
+        S = lam * D2tD2
         for c in range(3):
             M[c::3, c::3] += S
         M[np.diag_indices(3 * n)] += 1e-9 * wt
@@ -312,7 +308,12 @@ def refine_centreline(
         # are constant, so its fourth differences, which the penalty's gradient is, vanish and a
         # constant-curvature stretch is not biased; where no camera measures, the body is
         # continued as the cubic that joins its measured neighbours
-        b -= lam * (D2.T @ (D2 @ P))
+        dd = P[:-2] - 2.0 * P[1:-1] + P[2:]  # D2 P
+        g = np.zeros_like(P)  # D2^T (D2 P)
+        g[:-2] += dd
+        g[1:-1] -= 2.0 * dd
+        g[2:] += dd
+        b -= lam * g
         dx = _solve_banded_sym(M, b.reshape(-1), bandwidth=8).reshape(n, 3)
         P = P + dx
         if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6:
@@ -341,3 +342,64 @@ def _solve_banded_sym(M: np.ndarray, b: np.ndarray, bandwidth: int) -> np.ndarra
     for k in range(bandwidth + 1):
         ab[bandwidth - k, k:] = np.diagonal(M, k)
     return solveh_banded(ab, b)
+
+
+def _band_sums_numpy(cr, uv, tau, half_px, ok, gate, slab, reach):
+    """Reference of :func:`_band_sums` (cKDTree and NumPy), kept for the tests."""
+    n_s = uv.shape[0]
+    nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
+    idx_ok = np.flatnonzero(ok)
+    dist, j = cKDTree(uv[idx_ok]).query(cr, distance_upper_bound=reach)
+    sel = np.isfinite(dist)
+    cr, j = cr[sel], idx_ok[j[sel]]
+    rel = cr - uv[j]
+    along = np.einsum("ij,ij->i", rel, tau[j])
+    off = np.einsum("ij,ij->i", rel, nrm[j])
+    keep = (np.abs(along) <= slab) & (np.abs(np.abs(off) - half_px[j]) <= gate) & (j != 0)
+    j, off = j[keep], off[keep]
+    plus = off > 0
+    return (
+        np.bincount(j[plus], minlength=n_s),
+        np.bincount(j[~plus], minlength=n_s),
+        np.bincount(j[plus], weights=off[plus], minlength=n_s),
+        np.bincount(j[~plus], weights=off[~plus], minlength=n_s),
+    )
+
+
+@njit(cache=True)
+def _band_sums(cr, uv, tau, half_px, ok, gate, slab, reach):
+    """Per sample: counts and sums of the signed offsets (px) of the crack points on either
+    side of its band. A crack point belongs to its nearest sample (among ``ok``, within
+    ``reach`` px), is measured across that sample's image tangent ``tau`` (unit), and is kept
+    within ``slab`` px along it and ``gate`` px of the expected edge (``half_px``). The base
+    sample (0) takes none: its slab reaches past the body's end face."""
+    n_s = uv.shape[0]
+    cnt_p = np.zeros(n_s, np.int64)
+    cnt_m = np.zeros(n_s, np.int64)
+    sum_p = np.zeros(n_s)
+    sum_m = np.zeros(n_s)
+    r2 = reach * reach
+    for k in range(cr.shape[0]):
+        x, y = cr[k, 0], cr[k, 1]
+        best, jb = r2, -1
+        for j in range(n_s):
+            if not ok[j]:
+                continue
+            dx, dy = x - uv[j, 0], y - uv[j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, jb = d2, j
+        if jb <= 0:  # none within reach, or the base
+            continue
+        dx, dy = x - uv[jb, 0], y - uv[jb, 1]
+        along = dx * tau[jb, 0] + dy * tau[jb, 1]
+        off = -dx * tau[jb, 1] + dy * tau[jb, 0]
+        if abs(along) > slab or abs(abs(off) - half_px[jb]) > gate:
+            continue
+        if off > 0:
+            cnt_p[jb] += 1
+            sum_p[jb] += off
+        else:
+            cnt_m[jb] += 1
+            sum_m[jb] += off
+    return cnt_p, cnt_m, sum_p, sum_m

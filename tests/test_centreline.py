@@ -178,3 +178,29 @@ def test_bad_input_raises(rig):
     # a centreline 20 mm to the side: no band where the body is supposed to be
     with pytest.raises(ValueError, match="too little of the body"):
         refine_centreline(start + np.array([0.0, 0.02, 0.0]), masks, rig.cameras, cat)
+
+
+def test_band_sums_kernel_matches_the_numpy_reference():
+    """The compiled crack-to-sample accumulation against the cKDTree/NumPy reference on a
+    random band: the same counts and sums."""
+    from pipeline.centreline import _band_sums, _band_sums_numpy
+
+    rng = np.random.default_rng(4)
+    n = 60
+    t = np.linspace(0, 1.2, n)
+    uv = np.column_stack([600 + 400 * np.cos(t), 500 + 400 * np.sin(t)])
+    tau = np.column_stack([-np.sin(t), np.cos(t)])
+    half = np.full(n, 14.0)
+    ok = rng.random(n) > 0.1
+    # points scattered about both edges and further out
+    j = rng.integers(0, n, 4000)
+    off = rng.choice([-1.0, 1.0], 4000) * (14.0 + rng.normal(0, 3.0, 4000))
+    along = rng.uniform(-5, 5, 4000)
+    nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
+    cr = uv[j] + along[:, None] * tau[j] + off[:, None] * nrm[j]
+    args = (cr, uv, tau, half, ok, 2.5, 3.5, 30.0)
+    got = _band_sums(*args)
+    ref = _band_sums_numpy(*args)
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-9)
+    assert got[0].sum() > 1000  # the test exercises the kept branch
