@@ -203,4 +203,4 @@ def test_band_sums_kernel_matches_the_numpy_reference():
     ref = _band_sums_numpy(*args)
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=0, atol=1e-9)
-    assert got[0].sum() > 1000  # the test exercises the kept branch
+    assert got[0].sum() > 500 and got[1].sum() > 500  # both sides kept, some dropped
