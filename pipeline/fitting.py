@@ -697,12 +697,9 @@ def _magnet_by_centroid(
     Ck = np.column_stack([np.interp(s, knots, C[:, a]) for a in range(3)])
     d = np.linalg.norm(P - Ck, axis=1)
     g = np.clip(np.searchsorted(knots, s), 0, knots.size - 1)
-    counts = np.bincount(g, minlength=knots.size)
-    order = np.lexsort((d, g))
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    med = np.zeros(knots.size)
+    counts, med = _group_upper_median_nb(g, d, knots.size)
     has = counts >= 3
-    med[has] = d[order[starts[has] + counts[has] // 2]]
+    med[~has] = 0.0
     pop = np.flatnonzero(has)  # knots with points (the ends may run past the cloud)
     if pop.size < 8:
         return None
@@ -894,12 +891,9 @@ def fit_links(
         s, d, _j = _project_nb(P, samples, s_smp, tng)
         # trim against the local median distance (a tube's points sit within ~1.4 x median)
         g = np.clip(np.searchsorted(knots, s), 0, knots.size - 1)
-        med = np.zeros(knots.size)
-        order = np.lexsort((d, g))
-        counts = np.bincount(g, minlength=knots.size)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        counts, med = _group_upper_median_nb(g, d, knots.size)
         has = counts > 0
-        med[has] = d[order[starts[has] + counts[has] // 2]]
+        med[~has] = 0.0
         if (~has).any():
             med[~has] = np.interp(knots[~has], knots[has], med[has])
         med = np.maximum.reduce([med, np.roll(med, 1), np.roll(med, -1)])  # magnet/body steps
@@ -1438,3 +1432,38 @@ def _lq_bins_nb(s, P, lo, db, W, last):
             T[b, 1, a] += x * e
             T[b, 2, a] += x * e2
     return S, T
+
+
+def _group_upper_median(g: np.ndarray, d: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per group k < n of the values d: their count and the value of rank count // 2 (the upper
+    median), NaN for an empty group. NumPy reference (a lexsort) of :func:`_group_upper_median_nb`."""
+    order = np.lexsort((d, g))
+    counts = np.bincount(g, minlength=n)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    med = np.full(n, np.nan)
+    has = counts > 0
+    med[has] = d[order[starts[has] + counts[has] // 2]]
+    return counts, med
+
+
+@njit(cache=True)
+def _group_upper_median_nb(g, d, n):
+    """:func:`_group_upper_median` by a counting sort into groups and a sort of each group:
+    the same values (a rank's value does not depend on how ties are ordered)."""
+    counts = np.zeros(n, dtype=np.int64)
+    for i in range(g.size):
+        counts[g[i]] += 1
+    starts = np.zeros(n + 1, dtype=np.int64)
+    for k in range(n):
+        starts[k + 1] = starts[k] + counts[k]
+    fill = starts[:-1].copy()
+    v = np.empty(g.size)
+    for i in range(g.size):
+        v[fill[g[i]]] = d[i]
+        fill[g[i]] += 1
+    med = np.full(n, np.nan)
+    for k in range(n):
+        if counts[k] > 0:
+            part = np.sort(v[starts[k] : starts[k + 1]])
+            med[k] = part[counts[k] // 2]
+    return counts, med

@@ -316,3 +316,19 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
         got = _local_quadratic_nb(s_pts, P, lo, hi, 5e-4, h)
         for a, b in zip(ref, got, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_compiled_group_median_equals_lexsort_reference():
+    # the per-knot upper median of the fitter's trimming, compiled, against the lexsort one:
+    # equal values with ties (grid-quantised distances) and empty groups
+    from pipeline.fitting import _group_upper_median, _group_upper_median_nb
+
+    rng = np.random.default_rng(4)
+    for n in (1, 7, 120):
+        g = rng.integers(0, n, 3000)
+        g = g[g % 5 != 3] if n > 5 else g  # some groups empty
+        d = np.round(rng.uniform(0, 2e-3, g.size), 4)  # many ties
+        c_ref, m_ref = _group_upper_median(g, d, n)
+        c_nb, m_nb = _group_upper_median_nb(g, d, n)
+        np.testing.assert_array_equal(c_nb, c_ref)
+        np.testing.assert_array_equal(m_nb, m_ref)
