@@ -1355,35 +1355,22 @@ def _nb_circle_gauss_newton(x, y, cx, cy, r):
 @njit(cache=True)
 def _nearest_sample_nb(P, samples):
     """Index of the nearest sample of every point (a KD-tree query), by a search pruned with
-    block bounds.
+    bounds on runs of samples.
 
-    The samples are cut into runs of 8, each with a centre and a radius; no sample of a run is
-    nearer to a point than |p - centre| - radius, so a run whose bound exceeds the best
-    distance so far is skipped whole. The search starts from the previous point's nearest
-    sample (carved points come in grid order), so most runs fall at the bound test. The
-    nearest sample is the exact one (ties: the lowest index), as a KD-tree's, without its
-    build and query (~1 ms for 4k points).
+    The samples are cut into runs of 8 and those into groups of 8 runs, each run and group
+    with a centre and a radius; no sample of a run (group) is nearer to a point than
+    |p - centre| - radius, so a run (group) whose bound exceeds the best distance so far is
+    skipped whole. The search starts from the previous point's nearest sample (carved points
+    come in grid order), so most groups fall at the bound test. The nearest sample is the
+    exact one (ties: the lowest index), as a KD-tree's, without its build and query (~1 ms for
+    4k points).
     """
     n, m = P.shape[0], samples.shape[0]
     B = 8
     nb = (m + B - 1) // B
-    cen = np.zeros((nb, 3))
-    rad = np.zeros(nb)
-    for b in range(nb):
-        k0, k1 = b * B, min(m, b * B + B)
-        for k in range(k0, k1):
-            for a in range(3):
-                cen[b, a] += samples[k, a]
-        for a in range(3):
-            cen[b, a] /= k1 - k0
-        r2 = 0.0
-        for k in range(k0, k1):
-            e0 = samples[k, 0] - cen[b, 0]
-            e1 = samples[k, 1] - cen[b, 1]
-            e2 = samples[k, 2] - cen[b, 2]
-            r2 = max(r2, e0 * e0 + e1 * e1 + e2 * e2)
-        # a margin far above sqrt's rounding: a skipped run is strictly farther than the best
-        rad[b] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-15
+    ng = (nb + B - 1) // B
+    cen, rad = _run_bounds(samples, B)
+    gcen, grad = _run_bounds(samples, B * B)
     j_out = np.empty(n, dtype=np.int64)
     bj = 0
     for i in range(n):
@@ -1391,19 +1378,47 @@ def _nearest_sample_nb(P, samples):
         r0, r1, r2 = p0 - samples[bj, 0], p1 - samples[bj, 1], p2 - samples[bj, 2]
         best2 = r0 * r0 + r1 * r1 + r2 * r2
         best = np.sqrt(best2) * (1.0 + 1e-12)
-        for b in range(nb):
-            c0, c1, c2 = p0 - cen[b, 0], p1 - cen[b, 1], p2 - cen[b, 2]
-            lim = best + rad[b]
+        for g in range(ng):
+            c0, c1, c2 = p0 - gcen[g, 0], p1 - gcen[g, 1], p2 - gcen[g, 2]
+            lim = best + grad[g]
             if c0 * c0 + c1 * c1 + c2 * c2 > lim * lim:
                 continue
-            for k in range(b * B, min(m, b * B + B)):
-                r0, r1, r2 = p0 - samples[k, 0], p1 - samples[k, 1], p2 - samples[k, 2]
-                d2 = r0 * r0 + r1 * r1 + r2 * r2
-                if d2 < best2 or (d2 == best2 and k < bj):  # ties: the lowest index
-                    best2, bj = d2, k
-                    best = np.sqrt(best2) * (1.0 + 1e-12)
+            for b in range(g * B, min(nb, g * B + B)):
+                c0, c1, c2 = p0 - cen[b, 0], p1 - cen[b, 1], p2 - cen[b, 2]
+                lim = best + rad[b]
+                if c0 * c0 + c1 * c1 + c2 * c2 > lim * lim:
+                    continue
+                for k in range(b * B, min(m, b * B + B)):
+                    r0, r1, r2 = p0 - samples[k, 0], p1 - samples[k, 1], p2 - samples[k, 2]
+                    d2 = r0 * r0 + r1 * r1 + r2 * r2
+                    if d2 < best2 or (d2 == best2 and k < bj):  # ties: the lowest index
+                        best2, bj = d2, k
+                        best = np.sqrt(best2) * (1.0 + 1e-12)
         j_out[i] = bj
     return j_out
+
+
+@njit(cache=True)
+def _run_bounds(X, B):
+    """Centres and radii of the runs X[b B : (b + 1) B]; the radii padded far above sqrt's
+    rounding, so that a run skipped by its bound is strictly farther than the best."""
+    m = X.shape[0]
+    nb = (m + B - 1) // B
+    cen = np.zeros((nb, 3))
+    rad = np.zeros(nb)
+    for b in range(nb):
+        k0, k1 = b * B, min(m, b * B + B)
+        for k in range(k0, k1):
+            for a in range(3):
+                cen[b, a] += X[k, a]
+        for a in range(3):
+            cen[b, a] /= k1 - k0
+        r2 = 0.0
+        for k in range(k0, k1):
+            e0, e1, e2 = X[k, 0] - cen[b, 0], X[k, 1] - cen[b, 1], X[k, 2] - cen[b, 2]
+            r2 = max(r2, e0 * e0 + e1 * e1 + e2 * e2)
+        rad[b] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-15
+    return cen, rad
 
 
 @njit(cache=True)
