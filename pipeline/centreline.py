@@ -50,12 +50,14 @@ class CentrelineRefinement:
     ``centerline_world`` (K, 3) m, base first: the refined body followed by the magnet's axis
     (unchanged, or from ``magnet`` when given). ``rms_px`` per camera: RMS of the used samples'
     midline offsets after the fit; ``coverage`` per camera: fraction of body samples whose
-    midline that camera measured; ``shift_rms_m``: RMS move of the body samples.
+    midline that camera measured; ``edge_noise_px`` per camera: the outline points' scatter
+    about the band's edges (~0.25-0.3 px for a clean mask); ``shift_rms_m``: RMS move of the body samples.
     """
 
     centerline_world: np.ndarray
     rms_px: Mapping[str, float] = field(default_factory=dict)
     coverage: Mapping[str, float] = field(default_factory=dict)
+    edge_noise_px: Mapping[str, float] = field(default_factory=dict)
     shift_rms_m: float = float("nan")
     iterations: int = 0
 
@@ -145,14 +147,14 @@ def _midlines(
     ok &= tau_len > 0.3 * f / np.maximum(z, 1e-9)
     ok &= (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
     if ok.sum() < 2 or cr.shape[0] == 0:
-        return a, d, w
+        return a, d, w, float("nan")
     tau = tau / np.maximum(tau_len[:, None], 1e-300)
     nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
     reach = float(half_px[ok].max()) + gate + 2.0
     # the sample's slab across the band
     spacing = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     slab = 0.75 * np.median(spacing[np.isfinite(spacing)]) if spacing.size else 1.0
-    cnt_p, cnt_m, sum_p, sum_m = _band_sums(
+    cnt_p, cnt_m, sum_p, sum_m, sq_p, sq_m = _band_sums(
         np.ascontiguousarray(cr, dtype=np.float64),
         np.ascontiguousarray(np.where(ok[:, None], uv, 0.0)),
         np.ascontiguousarray(tau),
@@ -169,12 +171,17 @@ def _midlines(
     # a crossing or touching branch widens the band: that sample is not a midline
     both &= np.abs(width - 2 * half_px) <= np.maximum(2.0, 0.15 * 2 * half_px)
     d[both] = 0.5 * (mean_p[both] + mean_m[both])
-    # crack points scatter by ~0.3 px about the edge: the midline's variance
-    var = 0.09 / 4 * (1 / np.maximum(cnt_p, 1) + 1 / np.maximum(cnt_m, 1))
+    # the outline's scatter about each side's mean, pooled: ~0.25-0.3 px for crack points of a
+    # clean mask (each within half a pixel of the edge), more for a noisy segmentation
+    dev = (sq_p - cnt_p * mean_p**2) + (sq_m - cnt_m * mean_m**2)
+    dof = (cnt_p - 1) + (cnt_m - 1)
+    edge_px = float(np.sqrt(dev[both].sum() / dof[both].sum())) if both.any() else 0.3
+    # the midline's variance from the two sides' means
+    var = edge_px**2 / 4 * (1 / np.maximum(cnt_p, 1) + 1 / np.maximum(cnt_m, 1))
     w[both] = 1.0 / (var[both] + 0.01)  # floor: ~0.1 px of model error per sample
     # d(offset)/d(point): the image normal through the projection's Jacobian
     a[both] = np.einsum("ni,nij->nj", nrm[both], Jp[both])
-    return a, d, w
+    return a, d, w, edge_px
 
 
 def refine_centreline(
@@ -245,7 +252,7 @@ def refine_centreline(
         for m, e in enumerate((1.0, -2.0, 1.0)):
             i = np.arange(n - 2)
             np.add.at(D2tD2, (i + k, i + m), c * e)
-    stats: dict[str, tuple[float, float]] = {}
+    stats: dict[str, tuple[float, float, float]] = {}
     it = 0
     for it in range(1, iterations + 1):
         gate = gate_px[min(it - 1, len(gate_px) - 1)]
@@ -255,7 +262,7 @@ def refine_centreline(
         b = np.zeros((n, 3))
         cover = {}
         for name in names:
-            a, d, w = _midlines(cameras[name], outline[name], shape[name], P, T, r, gate)
+            a, d, w, edge_px = _midlines(cameras[name], outline[name], shape[name], P, T, r, gate)
             A += (w[:, None, None] * a[:, :, None]) * a[:, None, :]
             b += (w * d)[:, None] * a  # the axis' image is d px along the normal: a . dx = d
             used = w > 0
@@ -263,6 +270,7 @@ def refine_centreline(
             stats[name] = (
                 float(np.sqrt(np.mean(d[used] ** 2))) if used.any() else float("nan"),
                 cover[name],
+                edge_px,
             )
         if sum(c >= min_coverage for c in cover.values()) < 2:
             raise ValueError(
@@ -329,6 +337,7 @@ def refine_centreline(
         centerline_world=out,
         rms_px={k: v[0] for k, v in stats.items()},
         coverage={k: v[1] for k, v in stats.items()},
+        edge_noise_px={k: v[2] for k, v in stats.items()},
         shift_rms_m=float(np.sqrt(np.mean(np.sum((P - P0) ** 2, axis=1)))),
         iterations=it,
     )
@@ -363,13 +372,15 @@ def _band_sums_numpy(cr, uv, tau, half_px, ok, gate, slab, reach):
         np.bincount(j[~plus], minlength=n_s),
         np.bincount(j[plus], weights=off[plus], minlength=n_s),
         np.bincount(j[~plus], weights=off[~plus], minlength=n_s),
+        np.bincount(j[plus], weights=off[plus] ** 2, minlength=n_s),
+        np.bincount(j[~plus], weights=off[~plus] ** 2, minlength=n_s),
     )
 
 
 @njit(cache=True)
 def _band_sums(cr, uv, tau, half_px, ok, gate, slab, reach):
-    """Per sample: counts and sums of the signed offsets (px) of the crack points on either
-    side of its band. A crack point belongs to its nearest sample (among ``ok``, within
+    """Per sample: counts, sums and sums of squares of the signed offsets (px) of the crack
+    points on either side of its band. A crack point belongs to its nearest sample (among ``ok``, within
     ``reach`` px), is measured across that sample's image tangent ``tau`` (unit), and is kept
     within ``slab`` px along it and ``gate`` px of the expected edge (``half_px``). The base
     sample (0) takes none: its slab reaches past the body's end face."""
@@ -378,6 +389,8 @@ def _band_sums(cr, uv, tau, half_px, ok, gate, slab, reach):
     cnt_m = np.zeros(n_s, np.int64)
     sum_p = np.zeros(n_s)
     sum_m = np.zeros(n_s)
+    sq_p = np.zeros(n_s)
+    sq_m = np.zeros(n_s)
     r2 = reach * reach
     for k in range(cr.shape[0]):
         x, y = cr[k, 0], cr[k, 1]
@@ -399,7 +412,9 @@ def _band_sums(cr, uv, tau, half_px, ok, gate, slab, reach):
         if off > 0:
             cnt_p[jb] += 1
             sum_p[jb] += off
+            sq_p[jb] += off * off
         else:
             cnt_m[jb] += 1
             sum_m[jb] += off
-    return cnt_p, cnt_m, sum_p, sum_m
+            sq_m[jb] += off * off
+    return cnt_p, cnt_m, sum_p, sum_m, sq_p, sq_m

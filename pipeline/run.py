@@ -258,8 +258,13 @@ def _tip_off_the_body(fit, masks, cameras, cat, cl: CentrelineRefinement, reason
     start = linkfit_from_joints(
         np.stack([end[-1], end[-1] + cat.magnet_length_m * u / np.linalg.norm(u)])
     )
+    # the misfit that marks a pose stuck on the wrong outline (0.6 px for clean masks) scales
+    # with the outline's own scatter, which the body's band measures
+    edge = max((v for v in cl.edge_noise_px.values() if np.isfinite(v)), default=0.3)
     try:
-        tip = refine_tip(start, masks, cameras, cat, occluders_world=body)
+        tip = refine_tip(
+            start, masks, cameras, cat, occluders_world=body, max_rms_px=max(0.6, 2.0 * edge)
+        )
     except ValueError as e:
         reasons.append(f"tip not refined off the body either: {e}")
         return None

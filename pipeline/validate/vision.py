@@ -2,10 +2,12 @@
 
 Each protocol renders its scenario (cached in ``OUT/scenarios/<name>``), runs the vision stages
 on every frame exactly as the run loop composes them (segmentation -> C++ carving -> Open3D
-filtering -> link fitting, plus the ultrasound sweep for B3) and compares with the truth the
-simulator wrote. The thesis worked on point clouds exported from CAD (A1, A2) or from its
-stereo system (A3); here every number comes from rendered images through the whole chain,
-and A2's noise protocol adds the thesis' uniform noise (appendix .2.5) to those carved clouds.
+filtering -> link fitting -> tip and centreline refinement from the silhouettes, plus the
+ultrasound sweep for B3) and compares with the truth the simulator wrote. The thesis worked on
+point clouds exported from CAD (A1, A2) or from its stereo system (A3); here every number comes
+from rendered images through the whole chain. A2's noise protocol adds the thesis' uniform
+noise (appendix .2.5) to those carved clouds (for the cloud fitter alone, and through the whole
+chain) and, as the image-side analogue, to the silhouettes' outline.
 
 Writes ``OUT/results.json`` (the keys of issue 5, percent and mm) and ``OUT/report.md`` with
 the thesis' numbers beside ours, plots, and a note wherever a target is missed.
@@ -18,6 +20,7 @@ import math
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from calibration.rig import atomic_write_text
@@ -28,7 +31,7 @@ from pipeline.fitting import fit_circle, fit_links, menger_curvature
 from pipeline.recording import open_recording
 from pipeline.run import refine_fit
 from pipeline.segmentation import BackgroundModel, segment
-from pipeline.types import Cloud
+from pipeline.types import Cloud, Silhouettes
 from pipeline.ultrasound import sweep
 
 # (scenario, frames, every): small subsets of the thesis' protocols
@@ -48,6 +51,9 @@ THESIS = {
     "A2_noise_joint_shift_mm_10": 0.07,
     "A2_noise_joint_shift_mm_50": 0.2,
     "A2_noise_joint_shift_mm_90": 0.38,
+    "A2_noise_joint_shift_chain_mm_10": 0.07,
+    "A2_noise_joint_shift_chain_mm_50": 0.2,
+    "A2_noise_joint_shift_chain_mm_90": 0.38,
     "A3_curv1_err_per_m": -7.27,
     "A3_curv2_err_per_m": -10.21,
     "B2_x_err_pct": 1.35,
@@ -64,6 +70,9 @@ TARGETS = {  # key: (limit, how)
     "A2_noise_joint_shift_mm_10": (0.035, "abs"),
     "A2_noise_joint_shift_mm_50": (0.1, "abs"),
     "A2_noise_joint_shift_mm_90": (0.19, "abs"),
+    "A2_noise_joint_shift_chain_mm_10": (0.035, "abs"),
+    "A2_noise_joint_shift_chain_mm_50": (0.1, "abs"),
+    "A2_noise_joint_shift_chain_mm_90": (0.19, "abs"),
     "A3_curv1_err_per_m": (3.0, "abs"),
     "A3_curv2_err_per_m": (3.0, "abs"),
     "B2_x_err_pct": (0.5, "abs"),
@@ -122,10 +131,16 @@ class _Chain:
     def cloud(self, fr):
         t0 = time.perf_counter()
         sil = segment(fr.images, self.bg.for_frame(fr), self.cfg.segmentation)
+        self.times["segmentation"].append(time.perf_counter() - t0)
+        carved, filt = self.carve_filter(sil.masks)
+        return sil, carved, filt
+
+    def carve_filter(self, masks):
+        """Carving and filtering of silhouettes by camera name."""
         t1 = time.perf_counter()
         c = self.cfg.carving
         carved = carve(
-            [sil.masks[n] for n in self.rec.cameras],
+            [masks[n] for n in self.rec.cameras],
             self.cams,
             self.grid,
             rule=c.rule,
@@ -138,11 +153,9 @@ class _Chain:
             T_world_base=self.rec.T_world_base,
             catheter=self.rec.catheter,
         )
-        t3 = time.perf_counter()
-        self.times["segmentation"].append(t1 - t0)
         self.times["carving"].append(t2 - t1)
-        self.times["filtering"].append(t3 - t2)
-        return sil, carved, filt
+        self.times["filtering"].append(time.perf_counter() - t2)
+        return carved, filt
 
     def fit(self, cloud, fitting: FittingConfig | None = None, sil=None):
         """The link fit; with ``sil`` refined from the silhouettes (tip and centreline, as
@@ -198,6 +211,65 @@ def _wrap_deg(a):
     return (np.degrees(a) + 180.0) % 360.0 - 180.0
 
 
+def _outline_noise(mask: np.ndarray, a_px: float, rng) -> np.ndarray:
+    """The mask with its outline moved by uniform noise of +-``a_px`` px, independently per
+    pixel: the signed distance to the outline plus U(-a, a), thresholded at zero."""
+    m = np.asarray(mask, dtype=np.uint8)
+    inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    outside = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+    sdf = np.where(m > 0, inside - 0.5, 0.5 - outside)  # px, positive inside
+    return sdf + rng.uniform(-a_px, a_px, sdf.shape) > 0
+
+
+def _noise_protocols(ch: _Chain, clouds: list, fitting: FittingConfig) -> dict:
+    """Thesis .2.5: uniform noise of 10, 50 and 90 % of the body radius, the mean shift of the
+    joints against the noise-free result (mm). Three readings:
+
+    * ``A2_noise_joint_shift_mm_*``: the thesis' protocol, on x and y of the carved cloud, for
+      the cloud fitter alone (what the thesis measured on its CAD clouds);
+    * ``A2_noise_joint_shift_chain_mm_*``: the same noisy clouds through the whole chain (fit,
+      then the silhouette refinement of ``cathtrack run``; the silhouettes are unchanged);
+    * ``A2_outline_noise_joint_shift_mm_*``: the same amplitudes on the silhouettes' outline
+      instead (each outline pixel moved independently by U(-a, a), a in pixels at the body's
+      depth), through carving, filtering, fitting and refinement.
+    """
+    cat = ch.rec.catheter
+    rng = np.random.default_rng(0)
+    out = {}
+
+    def shift(f, ref):
+        return np.linalg.norm(f.joints_world - ref.joints_world, axis=1).mean()
+
+    for frac in (10, 50, 90):
+        a = frac / 100 * cat.body_radius_m
+        cloud_s, chain_s, outline_s = [], [], []
+        for filt, f_cloud, sil, f_chain in clouds:
+            P = filt.points_world.copy()
+            P[:, :2] += rng.uniform(-a, a, (len(P), 2))  # thesis .2.5: uniform, on x and y
+            noisy = Cloud(P, filt.voxel_m)
+            for dest, kw, ref in ((cloud_s, {}, f_cloud), (chain_s, {"sil": sil}, f_chain)):
+                try:
+                    dest.append(shift(ch.fit(noisy, fitting, **kw), ref))
+                except ValueError:
+                    dest.append(float("nan"))
+            masks = {}
+            for name, m in sil.masks.items():
+                cam = ch.rec.rig.cameras[name]
+                z = float(np.median(cam.to_camera(f_chain.centerline_world)[:, 2]))
+                a_px = a * 0.5 * (cam.K[0, 0] + cam.K[1, 1]) / z
+                masks[name] = _outline_noise(m, a_px, rng)
+            try:
+                _, filt_n = ch.carve_filter(masks)
+                f = ch.fit(filt_n, fitting, sil=Silhouettes(masks))
+                outline_s.append(shift(f, f_chain))
+            except ValueError:
+                outline_s.append(float("nan"))
+        out[f"A2_noise_joint_shift_mm_{frac}"] = float(1e3 * np.nanmean(cloud_s))
+        out[f"A2_noise_joint_shift_chain_mm_{frac}"] = float(1e3 * np.nanmean(chain_s))
+        out[f"A2_outline_noise_joint_shift_mm_{frac}"] = float(1e3 * np.nanmean(outline_s))
+    return out
+
+
 def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dict, dict]:
     res: dict = {}
     series: dict = {}
@@ -225,11 +297,11 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     cat = ch.rec.catheter
     k_true = math.radians(60.0) / cat.body_length_m
     a1_glob, a1_tri, a1_cent, noise_clouds = [], [], [], []
+    fc7 = ch.cfg.fitting.model_copy(update=dict(n_links=7))
     for fr in ch.frames():
         try:
             sil, carved, filt = ch.cloud(fr)
             account(ch, sil, carved, filt, fr)
-            fc7 = ch.cfg.fitting.model_copy(update=dict(n_links=7))
             f_cloud = ch.fit(filt, fc7)  # the noise protocol perturbs the cloud alone
             f = ch.fit(filt, fc7, sil=sil)
         except ValueError as e:
@@ -241,12 +313,13 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         kt = menger_curvature(Jb[:-2], Jb[1:-1], Jb[2:])
         a1_tri.append(np.max(np.abs(_pct(1 / kt, 1 / k_true))) if kt.size else float("nan"))
         a1_cent.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), 1 / k_true))
-        noise_clouds.append((filt, f_cloud))
+        noise_clouds.append((filt, f_cloud, sil, f))
     res["A1_radius_global_err_pct"] = float(np.nanmean(np.abs(a1_glob)))
     res["A1_radius_triple_max_err_pct"] = float(np.nanmax(a1_tri))
     res["A1_radius_centreline_err_pct"] = float(np.nanmean(np.abs(a1_cent)))
     timing.update({k: list(v) for k, v in ch.times.items()})
 
+    ch_a1 = ch
     # ---- A2: bend sweep 1..180 deg (every 10th frame) and the noise protocol on A1's clouds
     ch = chain("bend-sweep")
     bends, errs, errs_joint = [], [], []
@@ -278,22 +351,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         "err_pct": errs.tolist(),
         "err_joints_pct": list(map(float, errs_joint)),
     }
-    rng = np.random.default_rng(0)
-    for frac in (10, 50, 90):
-        shifts = []
-        for filt, f0 in noise_clouds:
-            a = frac / 100 * cat.body_radius_m
-            P = filt.points_world.copy()
-            P[:, :2] += rng.uniform(-a, a, (len(P), 2))  # thesis .2.5: uniform, on x and y
-            try:
-                f = ch.fit(
-                    Cloud(P, filt.voxel_m), ch.cfg.fitting.model_copy(update=dict(n_links=7))
-                )
-            except ValueError:
-                shifts.append(float("nan"))
-                continue
-            shifts.append(np.linalg.norm(f.joints_world - f0.joints_world, axis=1).mean())
-        res[f"A2_noise_joint_shift_mm_{frac}"] = float(1e3 * np.nanmean(shifts))
+    res.update(_noise_protocols(ch_a1, noise_clouds, fc7))
     for k, v in ch.times.items():
         timing.setdefault(k, []).extend(v)
 
@@ -451,35 +509,30 @@ def _plots(out: Path, series: dict) -> list[str]:
     return names
 
 
+_NOISE_WHY = (
+    "the thesis' protocol on the cloud fitter alone, without the silhouettes: the noise-free "
+    "carved cloud's fit is itself ~0.2 mm off the truth (its 0.5 mm voxels alias along the body "
+    "in a slowly varying pattern), and even the 10 % noise dithers that pattern, so the joints "
+    "move by about the fit's own error; the chain's joints come from the silhouettes, which "
+    "the cloud's noise does not reach (A2_noise_joint_shift_chain_mm_*)"
+)
 WHY = {
-    "A1_radius_global_err_pct": "the carved cloud's 0.5 mm voxels quantise a 2 mm body to 4 x 4 "
-    "voxels, so slice centres scatter by +-0.1-0.3 mm along the body with a slowly varying "
-    "(aliasing) pattern that smoothing cannot average out; eight joints carry it into the circle. "
-    "On clean CAD-like clouds (tests/test_fitting.py) the same fit is within 0.5%; see also the "
-    "fine-voxel figures below",
-    "A2_radius_err_mean_pct": "below ~10 deg the whole body's sagitta is under a millimetre, so "
-    "the voxel-level centreline error is tens of percent of the radius and dominates the 1-180 deg "
-    "mean; past ~90 deg the two views carve ghost volume where the returning branch crosses the "
-    "first, which the filter's section tracking removes for the most part (see the plot); the "
-    "thesis' 10-60 deg range is reported beside it",
-    "A2_noise_joint_shift_mm_10": "the carved cloud's ends move with the added noise",
-    "A2_noise_joint_shift_mm_50": "the carved cloud's ends move with the added noise",
-    "A2_noise_joint_shift_mm_90": "the carved cloud's ends move with the added noise",
-    "A3_curv1_err_per_m": "voxel quantisation and the smoothing half-width (3 mm, 1.5 mm in tight "
-    "bends) near the breaks",
-    "A3_curv2_err_per_m": "the 200 1/m piece bends by 172 deg: where its second half crosses the "
-    "first in both views, some ghost volume survives the filter's section tracking",
-    "B2_x_err_pct": "the fitted magnet axis: the filtered magnet points average within 0.2 mm of "
-    "its centre, but its axis is continued from the body's end tangent, which the magnet's own "
-    "two-view phantom biases",
-    "B2_d_err_pct": "as for x: the fitted magnet axis",
-    "B2_alpha_err_deg": "tip error across the bend plane (the fitted magnet axis)",
-    "B3_radius_err_stereo_pct": "voxel quantisation of the body (0.5 mm voxels)",
+    "A1_radius_global_err_pct": "the joints' circle; the refined centreline's own circle is "
+    "listed as A1_radius_centreline_err_pct",
+    "A2_radius_err_mean_pct": "the mean over 1-180 deg includes the 1 deg bend, whose body "
+    "sagitta is 0.1 mm",
+    "A2_noise_joint_shift_mm_10": _NOISE_WHY,
+    "A2_noise_joint_shift_mm_50": _NOISE_WHY,
+    "A2_noise_joint_shift_mm_90": _NOISE_WHY,
+    "A2_noise_joint_shift_chain_mm_90": "the base joint: its place along the body comes from "
+    "the noisy cloud's end",
+    "A3_curv1_err_per_m": "the break detector's smoothing half-width near the breaks",
+    "A3_curv2_err_per_m": "the break detector's smoothing half-width near the breaks",
+    "B3_radius_err_stereo_pct": "the refined centreline's circle over the body",
     "B3_radius_err_ultrasound_pct": "the sweep slices the voxelised, tube-trimmed cloud, so each "
     "section holds a few voxels and near the bend's end the cuts are oblique",
-    "tip_err_rms_mm": "the fitted magnet axis is 0.2-0.9 mm off sideways (its points' centroid "
-    "is not: the error is in the axis direction, continued from the body's end); finer voxels "
-    "(0.25 mm) bring the tip RMS to ~0.25 mm at about four times the filtering and fitting cost",
+    "tip_err_rms_mm": "frames where the magnet's pose could not be fitted to the silhouettes "
+    "keep the carved tip (see the dropped reasons)",
 }
 
 
@@ -488,8 +541,12 @@ def report_markdown(res: dict, plots: list[str]) -> str:
         "# Vision validation (thesis protocols A1-A3, B2-B3)",
         "",
         "Rendered scenarios -> segmentation -> C++ carving -> Open3D filtering -> link fitter "
-        "(and the ultrasound sweep for B3), compared with the simulator's truth. The thesis' "
-        "numbers are from CAD point clouds (A1, A2, B2, B3) or its stereo system (A3).",
+        "-> tip and centreline refinement from the silhouettes (and the ultrasound sweep for "
+        "B3), compared with the simulator's truth. The thesis' numbers are from CAD point "
+        "clouds (A1, A2, B2, B3) or its stereo system (A3). A2's noise keys: `_mm_*` the "
+        "thesis' cloud noise for the cloud fitter alone, `_chain_mm_*` the same noisy clouds "
+        "through the whole chain, `A2_outline_noise_*` the same amplitudes on the silhouettes' "
+        "outline (each outline pixel moved independently).",
         "",
         "| key | ours | thesis | target | met |",
         "| --- | ---: | ---: | ---: | :---: |",
