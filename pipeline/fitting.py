@@ -121,6 +121,16 @@ def fit_circle(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float
     return m + cx * e1 + cy * e2, n, float(abs(r)), rms
 
 
+def _circle_radius(points: np.ndarray) -> float:
+    """The radius of :func:`fit_circle`, compiled (:func:`_circle_radius_nb`: the same plane by
+    SVD, algebraic fit and Gauss-Newton, ~10 us against ~0.1 ms of NumPy calls): equal to
+    rounding, for the fitter's curvatures, which need only the radius."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    if P.shape[0] < 3:
+        raise ValueError(f"a circle needs at least 3 points, got {P.shape[0]}")
+    return float(_circle_radius_nb(P))
+
+
 def _line_fit(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Centroid, principal direction (total least squares) and elongation of points (k, 3).
 
@@ -246,6 +256,42 @@ def _local_quadratic_nb(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step
     the fit is the same to the bit: the fitter's end detection counts points in bins, and a
     carved cloud's arc lengths sit on its grid, so a last-bit change can move a bin edge."""
     return _local_quadratic_from(_lq_bins_nb, s, P, lo, hi, step, h)
+
+
+def _local_quadratic_compiled(s, P, lo: float, hi: float, step: float, h: float):
+    """:func:`_local_quadratic` compiled through the windows' solves (:func:`_lq_windows_nb`,
+    ~0.3 ms against ~0.7 ms): the same fit, but the window sums are added in another order
+    than NumPy's matrix products, so it agrees to rounding (~1e-16 m, ~1e-13 in the tangents
+    of the ill-conditioned end windows), not to the bit. :func:`fit_links` uses it only once
+    the ends are fixed, where the fit is continuous in its input; before, the ends come from
+    counts of grid-quantised arc lengths in bins, which a last-bit change can tip."""
+    nk = max(2, int(np.ceil((hi - lo) / step)) + 1)
+    knots = np.linspace(lo, hi, nk)
+    step = knots[1] - knots[0]
+    sub = 4
+    db = step / sub
+    W = max(2, int(np.ceil(h / db)))
+    h = W * db
+    o = np.arange(-W, W + 1)
+    d = o * db
+    w = np.clip(1.0 - np.abs(d / h) ** 3, 0.0, None) ** 3
+    A = np.zeros((o.size, 5, 5))
+    for p in range(5):
+        for i in range(p + 1):
+            A[:, p, i] = comb(p, i) * d ** (p - i) / h**p
+    beta, ok = _lq_windows_nb(
+        np.ascontiguousarray(s, dtype=np.float64),
+        np.ascontiguousarray(P, dtype=np.float64),
+        float(lo),
+        float(db),
+        W,
+        (nk - 1) * sub,
+        A * w[:, None, None],
+        float(w.max()),
+        nk,
+        sub,
+    )
+    return _local_quadratic_curve(knots, beta, ok, step, h)
 
 
 def _local_quadratic_from(bins, s, P, lo, hi, step, h):
@@ -407,7 +453,7 @@ def linkfit_from_joints(
     theta = theta_from_joints(J, T)
     k_tri = menger_curvature(J[:-2], J[1:-1], J[2:]) if J.shape[0] >= 3 else np.zeros(0)
     if J.shape[0] >= 3:
-        _, _, r, _ = fit_circle(J)
+        r = _circle_radius(J)
         k_glob = 0.0 if not np.isfinite(r) else 1.0 / r
     else:
         k_glob = 0.0
@@ -538,7 +584,7 @@ def curvature_segments(
             if turn < 0.05:
                 curv.append(turn / max(s[sel][-1] - s[sel][0], 1e-12))
             else:
-                _, _, r, _ = fit_circle(C[sel])
+                r = _circle_radius(C[sel])
                 curv.append(0.0 if not np.isfinite(r) else 1.0 / r)
             cache[i0, i1] = curv[-1]
         return np.array(curv)
@@ -1482,3 +1528,80 @@ def _group_upper_median_nb(g, d, n):
             part = np.sort(v[starts[k] : starts[k + 1]])
             med[k] = part[counts[k] // 2]
     return counts, med
+
+
+@njit(cache=True)
+def _lq_windows_nb(s, P, lo, db, W, last, Aw, wmax, nk, sub):
+    """The windows of :func:`_local_quadratic` after the binning (:func:`_lq_bins_nb`): per
+    knot the weighted moments (``Aw``: the bin-offset expansion times the tricube weights, as
+    there), the conditioning test and the solve of the 3x3 normal equations. Returns beta
+    (nk, power, axis), NaN where a window is not solvable, and ok (nk,)."""
+    S, T = _lq_bins_nb(s, P, lo, db, W, last)
+    no = 2 * W + 1
+    beta = np.full((nk, 3, 3), np.nan)
+    ok = np.zeros(nk, dtype=np.bool_)
+    G = np.empty((3, 3))
+    rhs = np.empty((3, 3))
+    mu = np.empty(5)
+    for kn in range(nk):
+        mu[:] = 0.0
+        rhs[:] = 0.0
+        for k in range(no):
+            b = kn * sub + k  # bin W + kn sub + (k - W)
+            for p in range(5):
+                for i in range(p + 1):
+                    mu[p] += S[b, i] * Aw[k, p, i]
+            for p in range(3):
+                for i in range(p + 1):
+                    c = Aw[k, p, i]
+                    for x in range(3):
+                        rhs[p, x] += T[b, i, x] * c
+        # a window needs a few points spread on both sides for a quadratic
+        if not (mu[0] >= 4.0 * wmax * 0.5 and mu[2] >= 0.02 * max(mu[0], 1e-300)):
+            continue
+        for r in range(3):
+            for q in range(3):
+                G[r, q] = mu[r + q]
+        ev = np.abs(np.linalg.eigvalsh(G))  # condition of the symmetric normal matrix
+        if not (ev.min() > 0 and ev.max() < 1e8 * ev.min()):
+            continue
+        ok[kn] = True
+        beta[kn] = np.linalg.solve(G, rhs)
+    return beta, ok
+
+
+@njit(cache=True)
+def _circle_radius_nb(P):
+    """:func:`fit_circle`'s radius: plane by SVD (collinear points: inf), the algebraic fit
+    in it, Gauss-Newton on the geometric distances (:func:`_nb_circle_gauss_newton`)."""
+    k = P.shape[0]
+    m = np.zeros(3)
+    for i in range(k):
+        m += P[i]
+    m /= k
+    Q = P - m
+    _, sv, Vt = np.linalg.svd(Q, full_matrices=False)
+    if sv[1] <= 1e-12 * max(sv[0], 1e-300):
+        return np.inf
+    x = Q @ Vt[0].copy()  # rows of a Fortran-ordered result: contiguous for the products
+    y = Q @ Vt[1].copy()
+    z = x * x + y * y
+    A = np.array(
+        [
+            [x @ x, x @ y, x.sum()],
+            [x @ y, y @ y, y.sum()],
+            [x.sum(), y.sum(), float(k)],
+        ]
+    )
+    rhs = np.array([x @ z, y @ z, z.sum()])
+    det = np.linalg.det(A)
+    if det != 0.0 and np.isfinite(det):
+        sol = np.linalg.solve(A, rhs)
+    else:  # fit_circle's LinAlgError branch: least squares on the design matrix
+        M = np.empty((k, 3))
+        M[:, 0], M[:, 1], M[:, 2] = x, y, 1.0
+        sol = np.linalg.lstsq(M, z)[0]
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r = np.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
+    cx, cy, r = _nb_circle_gauss_newton(x, y, cx, cy, r)
+    return abs(r)

@@ -332,3 +332,21 @@ def test_compiled_group_median_equals_lexsort_reference():
         c_nb, m_nb = _group_upper_median_nb(g, d, n)
         np.testing.assert_array_equal(c_nb, c_ref)
         np.testing.assert_array_equal(m_nb, m_ref)
+
+
+def test_compiled_circle_radius_matches_fit_circle():
+    # the fitter's curvatures take the radius from the compiled fit; fit_circle (NumPy) is its
+    # reference: the same radius to rounding on arcs in random planes, inf for collinear points
+    from pipeline.fitting import _circle_radius
+
+    rng = np.random.default_rng(9)
+    for _ in range(100):
+        k, R = int(rng.integers(3, 120)), rng.uniform(0.005, 0.5)
+        th = rng.uniform(0.0, rng.uniform(0.5, 6.0), k)
+        P = np.column_stack([R * np.cos(th), R * np.sin(th), np.zeros(k)])
+        P += rng.normal(0.0, 1e-3 * R, P.shape)
+        P = P @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T + rng.normal(size=3)
+        r_ref = fit_circle(P)[2]
+        assert _circle_radius(P) == pytest.approx(r_ref, rel=1e-9)
+    line = np.outer(np.linspace(0.0, 0.05, 12), [1.0, 2.0, 3.0])
+    assert np.isinf(fit_circle(line)[2]) and np.isinf(_circle_radius(line))
