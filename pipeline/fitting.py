@@ -986,14 +986,16 @@ def fit_links(
     if known_len:
         s1 = s0 + catheter.length_m
     h = cfg.bandwidth_m
-    knots, C, D = _local_quadratic_nb(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
+    # the ends are fixed: from here on the fit is continuous in its input, and the compiled
+    # local fit (equal to rounding, not to the bit) serves
+    knots, C, D = _local_quadratic_compiled(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
     # tight bends: the fourth-order smoothing bias grows as (kappa h)^4; narrow the window
     # where the shape needs it (a radius under 2.5 bandwidths), at the price of more noise
     turn = np.arccos(np.clip(np.einsum("ij,ij->i", D[:-1], D[1:]), -1, 1))
     k_max = np.percentile(turn / np.maximum(np.diff(knots), 1e-12), 90) if turn.size else 0.0
     if k_max * h > 0.4:
         h = max(0.5 * h, 0.4 / k_max)
-        knots, C, D = _local_quadratic_nb(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
+        knots, C, D = _local_quadratic_compiled(s[keep], P[keep], s0, s1, cfg.centreline_step_m, h)
     if cfg.hull_slice_axis_world is not None:
         C = _hull_slice_centres(
             P[keep],
