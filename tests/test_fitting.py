@@ -304,7 +304,7 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
     # fit_links' local quadratic bins the points in one compiled pass; the bincount version
     # (_local_quadratic) is its reference, equal to the bit, on a noisy bent tube whose arc
     # lengths run past both ends of the knot range
-    from pipeline.fitting import _local_quadratic, _local_quadratic_nb
+    from pipeline.fitting import _local_quadratic, _local_quadratic_compiled, _local_quadratic_nb
 
     s, C = planar_centerline([(0.02, 0.0), (0.03, 40.0)], plane_deg=30.0)
     P = tube_cloud(s, C, lambda s: np.full_like(s, R_BODY), 3e-4, seed=seed)
@@ -316,6 +316,11 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
         got = _local_quadratic_nb(s_pts, P, lo, hi, 5e-4, h)
         for a, b in zip(ref, got, strict=True):
             np.testing.assert_array_equal(a, b)
+        # compiled through the solves: the same fit to rounding (sums in another order)
+        knots, C, D = _local_quadratic_compiled(s_pts, P, lo, hi, 5e-4, h)
+        np.testing.assert_array_equal(knots, ref[0])
+        np.testing.assert_allclose(C, ref[1], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(D, ref[2], rtol=0, atol=1e-10)
 
 
 def test_compiled_group_median_equals_lexsort_reference():
