@@ -774,10 +774,10 @@ def _magnet_by_centroid(
     if sel.sum() < 4:
         return None
     s_ref = knots[sel][-1]
-    coef = [np.polyfit(knots[sel] - s_ref, C[sel, a], 2) for a in range(3)]
-    ts = np.linspace(0.0, 2 * h + Lm, 200)  # candidate face positions past s_ref
-    B = np.column_stack([np.polyval(coef[a], ts) for a in range(3)])
-    T = np.column_stack([np.polyval(np.polyder(coef[a]), ts) for a in range(3)])
+    coef = np.polyfit(knots[sel] - s_ref, C[sel], 2)  # (power, axis): the three axes at once
+    ts = np.linspace(0.0, 2 * h + Lm, 200)[:, None]  # candidate face positions past s_ref
+    B = (coef[0] * ts + coef[1]) * ts + coef[2]  # np.polyval's Horner steps, and its derivative
+    T = (2 * coef[0]) * ts + coef[1]
     T /= np.linalg.norm(T, axis=1, keepdims=True)
     miss = np.linalg.norm(B + 0.5 * Lm * T - c_m, axis=1)
     i = int(np.argmin(miss))
