@@ -492,11 +492,32 @@ def linkfit_from_joints(
 
 
 def _piecewise_linear_all(x: np.ndarray, y: np.ndarray, m_max: int, min_len: int):
+    """:func:`_piecewise_linear_all_ref` with the programme compiled (:func:`_dp_passes_nb`):
+    the same sums, differences and first-minimum choices, so the same splits and SSE."""
+    args, cost_n = _dp_passes_nb(
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(y, dtype=np.float64),
+        int(m_max),
+        int(min_len),
+    )
+    n = x.size
+    out_sse, out_bounds = [], []
+    for k in range(m_max):
+        bounds = [n]
+        for a in args[k::-1]:
+            bounds.append(int(a[bounds[-1]]))
+        out_sse.append(float(cost_n[k]))
+        out_bounds.append(bounds[::-1])
+    return out_sse, out_bounds
+
+
+def _piecewise_linear_all_ref(x: np.ndarray, y: np.ndarray, m_max: int, min_len: int):
     """Optimal splits of (x, y) into 1..``m_max`` independent line fits (DP on the SSE).
 
     One dynamic programme: after its k-th pass ``cost[j]`` is the least SSE of k pieces over
     points 0..j-1, so the splits for every k <= m_max come out of the same run by backtracking.
-    Returns (sse list, bounds list), index k-1 for k pieces.
+    Returns (sse list, bounds list), index k-1 for k pieces. NumPy reference of
+    :func:`_piecewise_linear_all`.
     """
     n = x.size
     S = [np.concatenate([[0.0], np.cumsum(a)]) for a in (np.ones(n), x, y, x * x, x * y, y * y)]
@@ -1607,3 +1628,53 @@ def _circle_radius_nb(P):
     r = np.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
     cx, cy, r = _nb_circle_gauss_newton(x, y, cx, cy, r)
     return abs(r)
+
+
+@njit(cache=True)
+def _dp_passes_nb(x, y, m_max, min_len):
+    """The passes of :func:`_piecewise_linear_all_ref`: the SSE of every piece i..j-1 from
+    cumulative sums, then m_max passes of cost[j] = min_i cost[i] + sse[i, j] (the first
+    minimum, as np.argmin, NaN first). Returns the argmin of each pass (m_max, n + 1) and
+    each pass's cost at n."""
+    n = x.size
+    S = np.zeros((6, n + 1))
+    for k in range(n):  # sequential running sums, as np.cumsum
+        S[0, k + 1] = S[0, k] + 1.0
+        S[1, k + 1] = S[1, k] + x[k]
+        S[2, k + 1] = S[2, k] + y[k]
+        S[3, k + 1] = S[3, k] + x[k] * x[k]
+        S[4, k + 1] = S[4, k] + x[k] * y[k]
+        S[5, k + 1] = S[5, k] + y[k] * y[k]
+    sse = np.full((n + 1, n + 1), np.inf)
+    for i in range(n + 1):
+        for j in range(i + 1, n + 1):
+            if j - i < min_len:
+                continue
+            c = S[0, j] - S[0, i]
+            sx, sy = S[1, j] - S[1, i], S[2, j] - S[2, i]
+            sxx, sxy, syy = S[3, j] - S[3, i], S[4, j] - S[4, i], S[5, j] - S[5, i]
+            vx = sxx - sx * sx / c
+            cxy = sxy - sx * sy / c
+            v = syy - sy * sy / c - (cxy * cxy / vx if vx > 1e-300 else 0.0)
+            sse[i, j] = 0.0 if v < 0.0 else v  # np.maximum(v, 0): NaN stays NaN
+    cost = np.full(n + 1, np.inf)
+    cost[0] = 0.0
+    args = np.zeros((m_max, n + 1), dtype=np.int64)
+    cost_n = np.empty(m_max)
+    new = np.empty(n + 1)
+    for k in range(m_max):
+        # rows of sse in order (contiguous): new[j] is the first minimum over i so far
+        for j in range(n + 1):
+            new[j] = cost[0] + sse[0, j]
+            args[k, j] = 0
+        for i in range(1, n + 1):
+            ci = cost[i]
+            for j in range(n + 1):
+                t = ci + sse[i, j]
+                b = new[j]
+                if t < b or (t != t and b == b):  # NaN is np.argmin's minimum (the first)
+                    new[j] = t
+                    args[k, j] = i
+        cost[:] = new
+        cost_n[k] = cost[n]
+    return args, cost_n

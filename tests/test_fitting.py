@@ -355,3 +355,22 @@ def test_compiled_circle_radius_matches_fit_circle():
         assert _circle_radius(P) == pytest.approx(r_ref, rel=1e-9)
     line = np.outer(np.linspace(0.0, 0.05, 12), [1.0, 2.0, 3.0])
     assert np.isinf(fit_circle(line)[2]) and np.isinf(_circle_radius(line))
+
+
+def test_compiled_piecewise_linear_equals_numpy_reference():
+    # the curvature breaks' dynamic programme, compiled, against the NumPy one: the same splits
+    # and SSE (to the bit) for every number of pieces, with ties (rounded data)
+    from pipeline.fitting import _piecewise_linear_all, _piecewise_linear_all_ref
+
+    rng = np.random.default_rng(2)
+    for t in range(60):
+        n = int(rng.integers(5, 121))
+        x = np.sort(rng.uniform(0.0, 0.05, n))
+        y = np.cumsum(rng.normal(0.0, 0.05, n))
+        if t % 3 == 0:
+            y = np.round(y, 2)
+        m, min_len = int(rng.integers(1, 6)), int(rng.integers(1, 8))
+        sse, bounds = _piecewise_linear_all(x, y, m, min_len)
+        sse_ref, bounds_ref = _piecewise_linear_all_ref(x, y, m, min_len)
+        assert bounds == bounds_ref
+        np.testing.assert_array_equal(sse, sse_ref)
