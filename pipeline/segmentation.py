@@ -365,10 +365,18 @@ def _count_box_words(words):
 
 @njit(cache=True)
 def _label_areas(labels, n):
-    """Pixels per label (0..n-1) of a label image: the CC_STAT_AREA column of OpenCV's stats."""
+    """Pixels per label (0..n-1) of a label image: the CC_STAT_AREA column of OpenCV's stats.
+
+    The background (label 0, most pixels) is what is left: one increment per pixel into the
+    same counter would serialise on it."""
     out = np.zeros(n, dtype=np.int32)  # OpenCV's dtype: argsort's order of equal areas
     H, W = labels.shape
+    fg = 0
     for r in range(H):
         for q in range(W):
-            out[labels[r, q]] += 1
+            k = labels[r, q]
+            if k != 0:
+                out[k] += 1
+                fg += 1
+    out[0] = H * W - fg
     return out
