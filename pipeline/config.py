@@ -293,8 +293,11 @@ class ObserverConfig(_Section):
         None, gt=0, description="vision angle noise; unset = estimated from the recording"
     )
     ekf_estimate_compliance: bool = False
-    ekf_tip_std_m: float = Field(
-        1e-4, gt=0, description="refined silhouette tip noise per axis (fused by the EKF)"
+    ekf_tip_std_m: float | None = Field(
+        None,
+        gt=0,
+        description="refined silhouette tip noise per axis (fused by the EKF); "
+        "unset = estimated from the recording",
     )
 
 

@@ -228,6 +228,44 @@ def vision_noise_rad(rec, vision, fits, model: Prbm, delay: int) -> float:
     return max(float(np.nanstd(r) / np.sqrt(2.0)), 1e-4)
 
 
+def tip_noise_m(rec, vision, fits, model: Prbm, delay: int) -> tuple[float, float]:
+    """The EKF's two tip-related noises (m), from the data.
+
+    * the refined tip's noise per axis: the frame-to-frame scatter of its residual against the
+      identified model's tip, as :func:`vision_noise_rad` does for the angles (floor 2 um);
+    * the chain's kinematic mismatch: the RMS per axis of the model's tip at the vision angles
+      minus the refined tip. The observers' chain has links of L/n while the body bends
+      continuously, so even exact angles put the chain's tip off the body's by this much;
+      the EKF adds it to the angles' noise (spread over the length) so that the angle and tip
+      measurements do not pull against each other.
+
+    Returns (nan, nan) when the recording has no refined tips.
+    """
+    tips = np.array(
+        [
+            np.full(3, np.nan)
+            if getattr(v, "tip_refined_world", None) is None
+            else np.asarray(v.tip_refined_world, dtype=np.float64)
+            for v in vision
+        ]
+    )
+    if not np.isfinite(tips).any():
+        return float("nan"), float("nan")
+    T = rec.T_world_base
+    B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
+    Bd = np.concatenate([np.repeat(B[:1], delay, axis=0), B[: len(B) - delay]]) if delay else B
+    _, pred_tip, _ = model.solve_sequence(Bd, gravity_of(rec), T)
+    r = np.diff(tips - pred_tip, axis=0)
+    noise = max(float(np.nanstd(r) / np.sqrt(2.0)), 2e-6) if np.isfinite(r).any() else 1e-4
+    theta = vision_chain_angles(fits, rec.catheter, model.n_links, T)
+    mismatch = []
+    for th, tip in zip(theta, tips, strict=True):
+        if np.all(np.isfinite(th)) and np.all(np.isfinite(tip)):
+            mismatch.append(model.tip_pose(th, T)[:3, 3] - tip)
+    kin = float(np.sqrt(np.mean(np.square(mismatch)))) if mismatch else 0.0
+    return noise, kin
+
+
 def _identified_models(rec, vision, fits, config: Config, want_cubic: bool):
     """(linear ComplianceModel, its Prbm, cubic Prbm or None): from a file or from vision."""
     p, cat = config.prbm, rec.catheter
@@ -288,11 +326,20 @@ def build_estimators(
         obs = LuenbergerObserver(model, g, T, gain=o.luenberger_gain)
         out.append(ObserverEstimator("luenberger", obs, cat, T, delay_s=d_s))
     if "ekf" in wanted:
+        delay_frames = round(d_s * rec.frame_rate_hz)
         sigma = o.ekf_measurement_std_rad
-        if sigma is None:
-            sigma = vision_noise_rad(rec, vision, fits, model, round(d_s * rec.frame_rate_hz))
+        tip_std = o.ekf_tip_std_m
+        if sigma is None or tip_std is None:
+            noise_tip, kin_m = tip_noise_m(rec, vision, fits, model, delay_frames)
+            if sigma is None:
+                sigma = vision_noise_rad(rec, vision, fits, model, delay_frames)
+                if np.isfinite(kin_m):  # the chain's mismatch, spread over the body's length
+                    sigma = float(np.hypot(sigma, kin_m / cat.length_m))
+            if tip_std is None:
+                tip_std = noise_tip if np.isfinite(noise_tip) else 1e-4
         if info is not None:
             info["ekf_measurement_std_rad"] = sigma
+            info["ekf_tip_std_m"] = tip_std
         ekf = ExtendedKalmanFilter(
             model,
             g,
@@ -300,7 +347,7 @@ def build_estimators(
             process_std_rad=o.ekf_process_std_rad,
             measurement_std_rad=sigma,
             estimate_compliance=o.ekf_estimate_compliance,
-            tip_std_m=o.ekf_tip_std_m,
+            tip_std_m=tip_std,
         )
         out.append(ObserverEstimator("ekf", ekf, cat, T, delay_s=d_s))
     return out

@@ -43,7 +43,7 @@ from pipeline.fitting import (
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.logger.runlog import log_frame_outcome, log_run_start, versions
-from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, TIP_REFINED_TOPIC
+from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, SHAPE_COLORS, TIP_REFINED_TOPIC
 from pipeline.metrics import axis_stats_mm, error_stats_mm
 from pipeline.recording import open_recording
 from pipeline.report import write_run_report
@@ -529,7 +529,10 @@ def log_estimates(logger: Logger, v: VisionOutput, r: FrameResult, *, cloud: boo
         logger.scalars(TIP_REFINED_TOPIC, t, {"tip_x_m": x, "tip_y_m": y, "tip_z_m": z})
     if v.centerline_refined_world is not None:  # likewise (stored as float64: exact)
         logger.shape(
-            CENTRELINE_REFINED_TOPIC, t, v.centerline_refined_world, color=(0.1, 0.9, 0.9, 1.0)
+            CENTRELINE_REFINED_TOPIC,
+            t,
+            v.centerline_refined_world,
+            color=SHAPE_COLORS[CENTRELINE_REFINED_TOPIC],
         )
     if v.fit is not None:
         logger.shape("/fit/links", t, v.fit.joints_world, color=(0.1, 0.8, 0.2, 1.0))
@@ -593,8 +596,9 @@ def finish_run(
             "frames_used": int(ident.frames_used),
             "linear_Nm_per_rad": np.asarray(ident.linear_Nm_per_rad).tolist(),
         }
-        if "ekf_measurement_std_rad" in info:
-            summary["identification"]["ekf_measurement_std_rad"] = info["ekf_measurement_std_rad"]
+        for key in ("ekf_measurement_std_rad", "ekf_tip_std_m"):
+            if key in info:
+                summary["identification"][key] = info[key]
         # Reusable in later runs: [prbm] compliance_file = "<run>/compliance.yaml".
         ident.save(out / "compliance.yaml")
     atomic_write_text(out / "config.toml", config.to_toml())

@@ -22,6 +22,9 @@ FIT_LINKS = "/fit/links"
 PRBM_SHAPE = "/prbm/shape"
 OBSERVER_SHAPE = "/observer/shape"
 TRUTH_SHAPE = "/truth/shape"
+# the body's centreline refined from the silhouettes (pipeline/centreline.py); replay places
+# the chain on it, as it has no images to recompute it from
+FIT_CENTRELINE = "/fit/centreline_refined"
 FIT_METRICS = "/fit/metrics"
 TIP = "/tip"
 TIMING = "/timing"
@@ -30,12 +33,13 @@ FIELD = "/field"
 RESULT = "/result"
 
 POINT_TOPICS = (CARVING_POINTS, FILTER_POINTS, ULTRASOUND_POINTS)
-SHAPE_TOPICS = (FIT_LINKS, PRBM_SHAPE, OBSERVER_SHAPE, TRUTH_SHAPE)
+SHAPE_TOPICS = (FIT_LINKS, FIT_CENTRELINE, PRBM_SHAPE, OBSERVER_SHAPE, TRUTH_SHAPE)
 SCALAR_TOPICS = (FIT_METRICS, TIP, TIMING)
 
 # Colours of the shape topics in the 3-D panel (RGBA in [0, 1]).
 SHAPE_COLORS: dict[str, tuple[float, float, float, float]] = {
     FIT_LINKS: (0.2, 0.6, 1.0, 1.0),
+    FIT_CENTRELINE: (0.1, 0.9, 0.9, 1.0),
     PRBM_SHAPE: (1.0, 0.55, 0.1, 1.0),
     OBSERVER_SHAPE: (0.3, 0.85, 0.3, 1.0),
     TRUTH_SHAPE: (0.9, 0.9, 0.9, 0.8),
@@ -94,6 +98,7 @@ __all__ = [
     "CARVING_POINTS",
     "FIELD",
     "FILTER_POINTS",
+    "FIT_CENTRELINE",
     "FIT_LINKS",
     "FIT_METRICS",
     "LOG",
@@ -118,6 +123,4 @@ __all__ = [
 # The magnet tip refined from the silhouettes (pipeline/tip.py): an image-stage output that
 # replay, which has no images, reads back instead of recomputing.
 TIP_REFINED_TOPIC = "/fit/tip_refined"
-# The body's centreline refined against the silhouettes (pipeline/centreline.py), for the
-# same reason: replay places the chain on it.
-CENTRELINE_REFINED_TOPIC = "/fit/centreline_refined"
+CENTRELINE_REFINED_TOPIC = FIT_CENTRELINE
