@@ -336,7 +336,10 @@ def build_estimators(
                 if np.isfinite(kin_m):  # the chain's mismatch, spread over the body's length
                     sigma = float(np.hypot(sigma, kin_m / cat.length_m))
             if tip_std is None:
-                tip_std = noise_tip if np.isfinite(noise_tip) else 1e-4
+                # the frame-to-frame scatter bounds the noise from above (it also holds the
+                # change of the model's error between frames, large in a sparse recording):
+                # capped at 0.1 mm, past any tip the refinement accepts (0.6 px ~ 0.04 mm)
+                tip_std = min(noise_tip, 1e-4) if np.isfinite(noise_tip) else 1e-4
         if info is not None:
             info["ekf_measurement_std_rad"] = sigma
             info["ekf_tip_std_m"] = tip_std
