@@ -1,8 +1,9 @@
 """Per-stage and whole-frame times of the vision chain on the sample recording.
 
-Stages: segmentation (OpenCV), carving (C++), filtering (Open3D), fitting (NumPy/SciPy), as
+Stages: segmentation (OpenCV), carving (C++), filtering and fitting (NumPy/SciPy, numba), as
 ``pipeline/run.py`` composes them, on decoded 1936x1216 image pairs held in memory and, for
-the whole frame, also with PNG decoding. Peers measured in the same run:
+the whole frame, also with PNG decoding; two untimed warm-up frames first (numba compiles or
+loads its kernels on first call). Peers measured in the same run:
 
 * segmentation vs a straightforward NumPy background difference + threshold + OpenCV
   components on the full image (no ROI, no half-contrast edges);
@@ -81,6 +82,22 @@ def main() -> None:
             if p.is_file():
                 cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         t_decode.append(time.perf_counter() - t0)
+
+    # warm-up, untimed: the numba kernels compile (or load from their cache) on first call
+    for fr in frames[:2]:
+        sil = segment(fr.images, bg.for_frame(fr), cfg.segmentation)
+        cloud = carve(
+            [sil.masks[n] for n in rec.cameras],
+            cams,
+            grid,
+            rule=c.rule,
+            outside=c.outside,
+            threads=1,
+        )
+        filt = filter_cloud(
+            cloud, cfg.filtering, T_world_base=rec.T_world_base, catheter=rec.catheter
+        )
+        fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
 
     T = {k: [] for k in ("segmentation", "carving", "filtering", "fitting", "frame")}
     peers = {"seg_numpy": [], "filter_o3d_only": [], "fit_thesis": []}
