@@ -315,8 +315,12 @@ def _local_quadratic_from(bins, s, P, lo, hi, step, h):
             A[:, p, i] = comb(p, i) * d ** (p - i) / h**p
     idx = W + np.arange(nk)[:, None] * sub + o[None, :]  # (nk, 2W+1)
     Aw = A * w[:, None, None]  # (o, p, i)
-    Mu = S[idx].reshape(nk, -1) @ Aw.transpose(0, 2, 1).reshape(-1, 5)  # (nk, p)
+    # S[idx].reshape(nk, -1), gathered compiled (the same values in the same C order: BLAS's
+    # product packs its operands, so it is the same product)
+    Mu = _lq_gather_nb(S, W, sub, nk) @ Aw.transpose(0, 2, 1).reshape(-1, 5)  # (nk, p)
     A3 = Aw[:, :3, :3].transpose(0, 2, 1).reshape(-1, 3)  # (o*i, a)
+    # this operand is a strided view (no copy), whose product NumPy sums in its own loop, not
+    # BLAS's: a contiguous gather would be summed otherwise, so it stays as it is
     Tw = T[idx].transpose(0, 3, 1, 2).reshape(nk, 3, -1)  # (nk, x, o*i)
     rhs = (Tw @ A3).transpose(0, 2, 1)  # (nk, a, x)
     G = np.stack([Mu[:, 0:3], Mu[:, 1:4], Mu[:, 2:5]], axis=1)  # Hankel (nk, 3, 3)
@@ -1678,3 +1682,15 @@ def _dp_passes_nb(x, y, m_max, min_len):
         cost[:] = new
         cost_n[k] = cost[n]
     return args, cost_n
+
+
+@njit(cache=True)
+def _lq_gather_nb(S, W, sub, nk):
+    """S[idx].reshape(nk, -1) for idx = W + k sub + o (o = -W..W)."""
+    no = 2 * W + 1
+    Sw = np.empty((nk, no * 5))
+    for k in range(nk):
+        for o in range(no):
+            for i in range(5):
+                Sw[k, o * 5 + i] = S[k * sub + o, i]
+    return Sw
