@@ -272,26 +272,20 @@ def _local_quadratic_compiled(s, P, lo: float, hi: float, step: float, h: float)
     db = step / sub
     W = max(2, int(np.ceil(h / db)))
     h = W * db
-    o = np.arange(-W, W + 1)
-    d = o * db
-    w = np.clip(1.0 - np.abs(d / h) ** 3, 0.0, None) ** 3
-    A = np.zeros((o.size, 5, 5))
-    for p in range(5):
-        for i in range(p + 1):
-            A[:, p, i] = comb(p, i) * d ** (p - i) / h**p
     beta, ok = _lq_windows_nb(
         np.ascontiguousarray(s, dtype=np.float64),
         np.ascontiguousarray(P, dtype=np.float64),
         float(lo),
         float(db),
         W,
-        (nk - 1) * sub,
-        A * w[:, None, None],
-        float(w.max()),
+        float(h),
         nk,
         sub,
     )
-    return _local_quadratic_curve(knots, beta, ok, step, h)
+    if not ok.any():
+        raise ValueError("too few points along the centreline for a local fit")
+    C, D = _lq_curve_nb(knots, beta, ok, float(step), float(h))
+    return knots, C, D
 
 
 def _local_quadratic_from(bins, s, P, lo, hi, step, h):
@@ -1558,13 +1552,26 @@ def _group_upper_median_nb(g, d, n):
 
 
 @njit(cache=True)
-def _lq_windows_nb(s, P, lo, db, W, last, Aw, wmax, nk, sub):
-    """The windows of :func:`_local_quadratic` after the binning (:func:`_lq_bins_nb`): per
-    knot the weighted moments (``Aw``: the bin-offset expansion times the tricube weights, as
-    there), the conditioning test and the solve of the 3x3 normal equations. Returns beta
+def _lq_windows_nb(s, P, lo, db, W, h, nk, sub):
+    """The windows of :func:`_local_quadratic`: the bins (:func:`_lq_bins_nb`), then per knot
+    the tricube-weighted moments of u = (s - knot) / h (the bin-offset expansion as there),
+    the conditioning test and the solve of the 3x3 normal equations. Returns beta
     (nk, power, axis), NaN where a window is not solvable, and ok (nk,)."""
-    S, T = _lq_bins_nb(s, P, lo, db, W, last)
+    last = (nk - 1) * sub
     no = 2 * W + 1
+    binom = np.array(
+        [[1, 0, 0, 0, 0], [1, 1, 0, 0, 0], [1, 2, 1, 0, 0], [1, 3, 3, 1, 0], [1, 4, 6, 4, 1]]
+    )
+    Aw = np.zeros((no, 5, 5))
+    wmax = 0.0
+    for k in range(no):
+        d = (k - W) * db
+        w = max(1.0 - abs(d / h) ** 3, 0.0) ** 3
+        wmax = max(wmax, w)
+        for p in range(5):
+            for i in range(p + 1):
+                Aw[k, p, i] = binom[p, i] * d ** (p - i) / h**p * w
+    S, T = _lq_bins_nb(s, P, lo, db, W, last)
     beta = np.full((nk, 3, 3), np.nan)
     ok = np.zeros(nk, dtype=np.bool_)
     G = np.empty((3, 3))
@@ -1694,3 +1701,41 @@ def _lq_gather_nb(S, W, sub, nk):
             for i in range(5):
                 Sw[k, o * 5 + i] = S[k * sub + o, i]
     return Sw
+
+
+@njit(cache=True)
+def _lq_curve_nb(knots, beta, ok, step, h):
+    """:func:`_local_quadratic_curve` compiled (``ok`` has a window)."""
+    nk = knots.size
+    good = np.flatnonzero(ok)
+    kw = int(np.ceil(h / step - 1e-9))
+    if nk - 1 - kw >= kw:
+        lo_k, hi_k = kw, nk - 1 - kw
+    else:
+        lo_k, hi_k = nk // 2, nk // 2
+    C = np.empty((nk, 3))
+    D = np.empty((nk, 3))
+    u = np.empty(nk)
+    for k in range(nk):
+        kc = min(max(k, lo_k), hi_k)
+        # the nearest knot with a solvable window (on a tie the one after it)
+        pos = min(np.searchsorted(good, kc), good.size - 1)
+        nxt, prev = good[pos], good[max(pos - 1, 0)]
+        kc = nxt if abs(nxt - kc) <= abs(prev - kc) else prev
+        u[k] = (knots[k] - knots[kc]) / h
+        for a in range(3):
+            C[k, a] = beta[kc, 0, a] + u[k] * beta[kc, 1, a] + (u[k] * u[k]) * beta[kc, 2, a]
+            D[k, a] = beta[kc, 1, a] + 2.0 * u[k] * beta[kc, 2, a]
+    # farther than one bandwidth from its window's knot: interpolate instead
+    far = np.abs(u) > max(1.0, kw * step / h) + 1e-9
+    near = ~far
+    if far.any() and near.sum() >= 2:
+        kn = knots[near]
+        for a in range(3):
+            C[far, a] = np.interp(knots[far], kn, C[near, a])
+            D[far, a] = np.interp(knots[far], kn, D[near, a])
+    for k in range(nk):
+        nd = max(np.sqrt(D[k, 0] ** 2 + D[k, 1] ** 2 + D[k, 2] ** 2), 1e-300)
+        for a in range(3):
+            D[k, a] /= nd
+    return C, D
