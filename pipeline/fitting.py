@@ -1030,17 +1030,7 @@ def fit_links(
     # offset of the first and last bandwidth from the mean residual of their points (the
     # shape, i.e. slope and curvature, stays that of the local fit), tapered to zero inwards.
     sk_, Pk_ = s[keep], P[keep]
-    for end, sgn in ((s0, 1.0), (s1, -1.0)):
-        near = (sgn * (sk_ - end) >= 0) & (sgn * (sk_ - end) <= h)
-        if near.sum() < cfg.min_points:
-            continue
-        Ci = np.column_stack([np.interp(sk_[near], knots, C[:, a]) for a in range(3)])
-        Ti = np.column_stack([np.interp(sk_[near], knots, D[:, a]) for a in range(3)])
-        r = Pk_[near] - Ci
-        r -= np.einsum("ij,ij->i", r, Ti)[:, None] * Ti
-        off = r.mean(axis=0)
-        taper = np.clip(1.0 - sgn * (knots - end) / h, 0.0, 1.0)
-        C = C + taper[:, None] * off
+    C = _end_offsets_nb(sk_, Pk_, knots, C, D, float(s0), float(s1), float(h), cfg.min_points)
     # 4b. The magnet is a rigid cylinder, wider than the body: its axis is a line fit to its
     # points and the tip is where the points end along that axis (the local fit would smear
     # the wide end face).
@@ -1739,3 +1729,52 @@ def _lq_curve_nb(knots, beta, ok, step, h):
         for a in range(3):
             D[k, a] /= nd
     return C, D
+
+
+def _end_offsets(sk, Pk, knots, C, D, s0, s1, h, min_points):
+    """Step 4a of :func:`fit_links`: each end's first bandwidth moved by the mean lateral
+    residual of its points, tapered to zero inwards. NumPy reference of
+    :func:`_end_offsets_nb`."""
+    for end, sgn in ((s0, 1.0), (s1, -1.0)):
+        near = (sgn * (sk - end) >= 0) & (sgn * (sk - end) <= h)
+        if near.sum() < min_points:
+            continue
+        Ci = np.column_stack([np.interp(sk[near], knots, C[:, a]) for a in range(3)])
+        Ti = np.column_stack([np.interp(sk[near], knots, D[:, a]) for a in range(3)])
+        r = Pk[near] - Ci
+        r -= np.einsum("ij,ij->i", r, Ti)[:, None] * Ti
+        off = r.mean(axis=0)
+        taper = np.clip(1.0 - sgn * (knots - end) / h, 0.0, 1.0)
+        C = C + taper[:, None] * off
+    return C
+
+
+@njit(cache=True)
+def _end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
+    """:func:`_end_offsets` compiled (the same selection; sums in another order)."""
+    C = C.copy()
+    for end, sgn in ((s0, 1.0), (s1, -1.0)):
+        near = (sgn * (sk - end) >= 0) & (sgn * (sk - end) <= h)
+        m = near.sum()
+        if m < min_points:
+            continue
+        sn = sk[near]
+        Pn = Pk[near]
+        off = np.zeros(3)
+        Ci = np.empty((m, 3))
+        Ti = np.empty((m, 3))
+        for a in range(3):
+            Ci[:, a] = np.interp(sn, knots, C[:, a])
+            Ti[:, a] = np.interp(sn, knots, D[:, a])
+        for i in range(m):
+            r0, r1, r2 = Pn[i, 0] - Ci[i, 0], Pn[i, 1] - Ci[i, 1], Pn[i, 2] - Ci[i, 2]
+            a = r0 * Ti[i, 0] + r1 * Ti[i, 1] + r2 * Ti[i, 2]
+            off[0] += r0 - a * Ti[i, 0]
+            off[1] += r1 - a * Ti[i, 1]
+            off[2] += r2 - a * Ti[i, 2]
+        off /= m
+        for k in range(knots.size):
+            taper = min(max(1.0 - sgn * (knots[k] - end) / h, 0.0), 1.0)
+            for a in range(3):
+                C[k, a] = C[k, a] + taper * off[a]
+    return C

@@ -374,3 +374,21 @@ def test_compiled_piecewise_linear_equals_numpy_reference():
         sse_ref, bounds_ref = _piecewise_linear_all_ref(x, y, m, min_len)
         assert bounds == bounds_ref
         np.testing.assert_array_equal(sse, sse_ref)
+
+
+def test_compiled_end_offsets_match_numpy_reference():
+    # step 4a of fit_links (the ends' lateral offsets), compiled, against the NumPy one
+    from pipeline.fitting import _end_offsets, _end_offsets_nb
+
+    rng = np.random.default_rng(5)
+    knots = np.linspace(0.0, 0.05, 101)
+    C = np.column_stack([knots, 0.002 * np.sin(40 * knots), np.zeros_like(knots)])
+    D = np.gradient(C, knots, axis=0)
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    sk = rng.uniform(-0.001, 0.051, 3000)
+    Pk = np.column_stack([np.interp(sk, knots, C[:, a]) for a in range(3)])
+    Pk += rng.normal(0.0, 3e-4, Pk.shape) + np.array([0.0, 2e-4, -1e-4])  # an offset to find
+    for s0, s1, min_points in ((0.0, 0.05, 8), (0.001, 0.049, 8), (0.0, 0.05, 10_000)):
+        ref = _end_offsets(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
+        got = _end_offsets_nb(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
