@@ -196,6 +196,7 @@ def refine_centreline(
     gate_px: tuple[float, ...] = (6.0, 3.0, 2.0),
     smooth_length_m: float = 0.25e-3,
     min_coverage: float = 0.5,
+    refine_ends: bool = True,
 ) -> CentrelineRefinement:
     """Refine a fitted centreline (K, 3) world m, base first, against the silhouettes.
 
@@ -206,7 +207,9 @@ def refine_centreline(
     from the expected band edge are ignored, one value per iteration (the last repeats).
     ``smooth_length_m``: the corrections' second differences are weighed so that over this
     length they cost as much as a sample's midlines (a correlation length: it bridges samples
-    no camera measures without smoothing the shape itself). Raises ``ValueError`` when fewer than two cameras
+    no camera measures without smoothing the shape itself). ``refine_ends``: move the base
+    (and a magnet-less distal end) along the body to its end face in the silhouettes, where
+    the silhouette ends there (a body that continues into a sheath keeps the start's). Raises ``ValueError`` when fewer than two cameras
     measure at least ``min_coverage`` of the body's samples.
     """
     C = np.asarray(centerline_world, dtype=np.float64)
@@ -254,8 +257,22 @@ def refine_centreline(
             np.add.at(D2tD2, (i + k, i + m), c * e)
     stats: dict[str, tuple[float, float, float]] = {}
     it = 0
+    ends = [(0, 1.0)] + ([(n - 1, -1.0)] if Lm <= 0 else [])
     for it in range(1, iterations + 1):
         gate = gate_px[min(it - 1, len(gate_px) - 1)]
+        if refine_ends and it > 1:
+            # the free ends along the body, to their end faces' outline: the base, and the
+            # distal end of a catheter without a magnet (a magnet's end is the magnet's); the
+            # solve that follows places them across the body from their neighbours
+            moved_any = False
+            for k, sgn in ends:
+                moved = _end_moved(cameras, outline, P, k, sgn, r, step_m)
+                if moved is not None:
+                    P[k], moved_any = moved, True
+            if moved_any:  # even spacing again, or the smoothing would pull the ends back
+                s_p = _arc(P)
+                u = np.linspace(0.0, s_p[-1], n)
+                P = np.column_stack([np.interp(u, s_p, P[:, a]) for a in range(3)])
         T = _tangents(P)
         # normal equations of the 3n corrections, assembled as (n, 3, 3) blocks plus the band
         A = np.zeros((n, 3, 3))
@@ -324,7 +341,7 @@ def refine_centreline(
         b -= lam * g
         dx = _solve_banded_sym(M, b.reshape(-1), bandwidth=8).reshape(n, 3)
         P = P + dx
-        if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6:
+        if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6 and not refine_ends:
             break
     # the body's end joins the magnet's proximal cap (its pose from the silhouettes) or the
     # input's magnet part
@@ -341,6 +358,54 @@ def refine_centreline(
         shift_rms_m=float(np.sqrt(np.mean(np.sum((P - P0) ** 2, axis=1)))),
         iterations=it,
     )
+
+
+def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:
+    """The body's end sample ``k`` (``sgn`` +1 at the base, -1 at the distal end) moved along
+    the body to its end face's outline in the cameras (None where no camera shows an end
+    face, e.g. a body that continues into a sheath).
+
+    The end face is a disc of the body's radius; its image is an ellipse of semi-axes w (the
+    band's half-width) across and b = w |t . ray| along the image tangent, and only its outer
+    half is outline. The crack points within 0.6 w of the axis lie on that half-ellipse at
+    0.8 b to b beyond the disc's centre (0.93 b on average), which is subtracted.
+    """
+    m = min(P.shape[0] - 1, max(1, round(2e-3 / step_m)))
+    inward = (P[m] - P[0]) if sgn > 0 else (P[-1 - m] - P[-1])
+    inward = inward / np.linalg.norm(inward)
+    est, wts = [], []
+    for name, cr in outline.items():
+        cam = cameras[name]
+        if cr.shape[0] == 0:
+            continue
+        h = 1e-6
+        uv = cam.project(np.stack([P[k], P[k] - h * inward]))
+        if not np.all(np.isfinite(uv)):
+            continue
+        out_px = (uv[1] - uv[0]) / h  # px per m outward along the body
+        rate = float(np.linalg.norm(out_px))
+        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        z = float(cam.to_camera(P[k][None])[0, 2])
+        w = f * r / z
+        if rate < 0.3 * f / z:  # seen nearly end-on: no end face to measure along the body
+            continue
+        tau = out_px / rate
+        rel = cr - uv[0]
+        along = rel @ tau  # px, outward
+        across = rel @ np.array([-tau[1], tau[0]])
+        # the end face's outline: near the axis, within ~1.5 mm of the start's end
+        sel = (np.abs(across) < 0.6 * w) & (np.abs(along) < 1.5e-3 * rate + w)
+        if sel.sum() < 3:
+            continue
+        ray = P[k] - cam.center_world
+        ray /= np.linalg.norm(ray)
+        b = w * abs(float(inward @ ray))
+        est.append((float(np.mean(along[sel])) - 0.93 * b) / rate)
+        wts.append(rate * sel.sum() ** 0.5)
+    if not est:
+        return None
+    # positive: the end lies beyond the sample, outward (against ``inward``)
+    return P[k] - float(np.average(est, weights=wts)) * inward
 
 
 def _solve_banded_sym(M: np.ndarray, b: np.ndarray, bandwidth: int) -> np.ndarray:

@@ -204,3 +204,29 @@ def test_band_sums_kernel_matches_the_numpy_reference():
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=0, atol=1e-9)
     assert got[0].sum() > 500 and got[1].sum() > 500  # both sides kept, some dropped
+
+
+@pytest.mark.parametrize("base_shift_m", [-0.3e-3, 0.3e-3])
+def test_the_ends_move_to_their_end_faces(rig, base_shift_m):
+    """A start whose base is 0.3 mm off along the body (the carved cloud's end is that
+    uncertain) and a catheter without a magnet, whose distal end is 0.3 mm short: both ends
+    come back to their end faces within 60 um (a pixel is ~70 um; an end face aligned with the
+    pixel grid is quantised to half of one)."""
+    from dataclasses import replace
+
+    cat = replace(bigmag_catheter(), magnet_length_m=0.0, magnet_radius_m=0.0)
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(2), 0.1e-3)
+    u0 = (start[4] - start[0]) / np.linalg.norm(start[4] - start[0])
+    u1 = (start[-1] - start[-5]) / np.linalg.norm(start[-1] - start[-5])
+    start[0] += base_shift_m * u0  # > 0: inside the body
+    start[-1] -= 0.3e-3 * u1  # short of the tip
+    for ends, bound in ((False, 0.2e-3), (True, 60e-6)):
+        C = refine_centreline(start, masks, rig.cameras, cat, refine_ends=ends).centerline_world
+        e0, e1 = np.linalg.norm(C[0] - pts[0]), np.linalg.norm(C[-1] - pts[-1])
+        print(f"ends {ends}: base {1e6 * e0:.1f} um, tip {1e6 * e1:.1f} um")
+        if ends:
+            assert e0 < bound and e1 < bound
+        else:  # without the end faces the ends stay where the start put them
+            assert e0 > bound and e1 > bound
