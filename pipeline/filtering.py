@@ -441,7 +441,7 @@ def filter_cloud(
         else:
             C = _geodesic_centreline(Pk, start, voxel, cfg.centreline_step_m)
         if C is not None:
-            d, s = _track_distance_nb(Pk, C) if len(C) > 2 else tube_distance(Pk, C)
+            d, s = _track_distance_fast(Pk, C) if len(C) > 2 else tube_distance(Pk, C)
             total = np.linalg.norm(np.diff(C, axis=0), axis=1).sum()
             # only the thin body is trimmed: across the magnet (as wide as the slabs are long)
             # the centreline is a poor axis, so the magnet and a few slabs before it are kept
@@ -668,9 +668,19 @@ def _track_centreline_nb(
     return out[:n_out].copy()
 
 
+def _track_distance_fast(P: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_track_distance` compiled: the nearest centres by the fitter's pruned search,
+    then :func:`_track_distance_nb`. (Called from here, not from inside the kernel: numba's
+    cache of a kernel does not notice a change of a kernel it calls from another module.)"""
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    C = np.ascontiguousarray(C, dtype=np.float64)
+    return _track_distance_nb(P, C, _nearest_sample_nb(P, C))
+
+
 @njit(cache=True)
-def _track_distance_nb(P, C):
-    """:func:`_track_distance` compiled, the nearest centres by the fitter's pruned search."""
+def _track_distance_nb(P, C, nearest):
+    """The foot points of :func:`_track_distance` on the two segments at each point's nearest
+    centre ``nearest``."""
     n, m = P.shape[0], C.shape[0]
     ns = m - 1
     seg = np.empty((ns, 3))
@@ -683,7 +693,6 @@ def _track_distance_nb(P, C):
         cum[k + 1] = cum[k] + math.sqrt(L2[k])
     best_d = np.empty(n)
     best_s = np.empty(n)
-    nearest = _nearest_sample_nb(P, C)
     for i in range(n):
         p0, p1, p2 = P[i, 0], P[i, 1], P[i, 2]
         j = nearest[i]

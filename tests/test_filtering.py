@@ -237,7 +237,7 @@ def test_compiled_track_none_without_points_at_the_base():
 def test_compiled_track_distance_matches_references(seed):
     # the compiled foot-point search against the cKDTree one it replaces and against the
     # dense-sample tube_distance, on a wavy track of ~1 mm steps
-    from pipeline.filtering import _track_distance, _track_distance_nb
+    from pipeline.filtering import _track_distance, _track_distance_fast
 
     rng = np.random.default_rng(seed)
     t = np.linspace(0.0, 0.05, 51)
@@ -245,7 +245,7 @@ def test_compiled_track_distance_matches_references(seed):
     C += rng.normal(0, 5e-5, C.shape)
     P = C[rng.integers(0, len(C), 3000)] + rng.normal(0, 2e-3, (3000, 3))
     d_ref, s_ref = _track_distance(P, C)
-    d_nb, s_nb = _track_distance_nb(P, C)
+    d_nb, s_nb = _track_distance_fast(P, C)
     np.testing.assert_allclose(d_nb, d_ref, rtol=0, atol=1e-15)
     np.testing.assert_allclose(s_nb, s_ref, rtol=0, atol=1e-15)
     d_td, _ = tube_distance(P, C)
