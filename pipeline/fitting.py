@@ -759,10 +759,9 @@ def _magnet_by_centroid(
     Returns None where the magnet is not found (no wide end).
     """
     rb, rm, Lm = catheter.body_radius_m, catheter.magnet_radius_m, catheter.magnet_length_m
-    Ck = np.column_stack([np.interp(s, knots, C[:, a]) for a in range(3)])
-    d = np.linalg.norm(P - Ck, axis=1)
-    g = np.clip(np.searchsorted(knots, s), 0, knots.size - 1)
-    counts, med = _group_upper_median_nb(g, d, knots.size)
+    d, counts, med = _knot_distances_nb(
+        np.ascontiguousarray(P), np.ascontiguousarray(s), knots, np.ascontiguousarray(C)
+    )
     has = counts >= 3
     med[~has] = 0.0
     pop = np.flatnonzero(has)  # knots with points (the ends may run past the cloud)
@@ -1778,3 +1777,21 @@ def _end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
             for a in range(3):
                 C[k, a] = C[k, a] + taper * off[a]
     return C
+
+
+@njit(cache=True)
+def _knot_distances_nb(P, s, knots, C):
+    """Distances of the points to the centreline C at their arc length s (interpolated
+    between knots) and, per knot (the points with s up to it), their count and upper median
+    (:func:`_group_upper_median_nb`)."""
+    n = s.size
+    Ck = np.empty((n, 3))
+    for a in range(3):
+        Ck[:, a] = np.interp(s, knots, C[:, a])
+    d = np.empty(n)
+    for i in range(n):
+        e0, e1, e2 = P[i, 0] - Ck[i, 0], P[i, 1] - Ck[i, 1], P[i, 2] - Ck[i, 2]
+        d[i] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    g = np.minimum(np.searchsorted(knots, s), knots.size - 1)
+    counts, med = _group_upper_median_nb(g, d, knots.size)
+    return d, counts, med
