@@ -3,8 +3,9 @@
 1. Crop to the workspace box (a NumPy box test on the points).
 2. Outliers. A cloud carved on a voxel grid has no isolated outliers, only small blobs of
    voxels whose projections fall in both masks' noise: the 26-connected components of the
-   voxel indices (``Cloud.indices``; scipy.ndimage.label on the dense sub-box holding the
-   cloud, ~1 ms for 4k voxels) smaller than ``min_component_voxels`` are dropped. Open3D's
+   voxel indices (``Cloud.indices``; a compiled union-find over the occupied voxels, ~0.1 ms
+   for 4k voxels, labelled as scipy.ndimage.label labels the dense sub-box holding the cloud)
+   smaller than ``min_component_voxels`` are dropped. Open3D's
    statistical outlier removal (~12 ms for 4k points: a KD-tree and k neighbours per point)
    stays available (``outlier_method="statistical"``) for clouds that do not come from a grid.
 3. Clusters: components of blocks ``cluster_eps_m / 2`` wide (pieces closer than about
@@ -30,7 +31,9 @@
 
 Open3D remains where it is the right tool: voxel downsampling, DBSCAN and statistical
 outlier removal of general (non-grid) clouds. On a carved grid the connectivity of voxel
-indices answers the same questions exactly and an order of magnitude faster.
+indices answers the same questions exactly and an order of magnitude faster. The track, its
+distances and the components run compiled (numba); their NumPy/SciPy versions stay as the
+references the tests compare them with.
 """
 
 from __future__ import annotations
