@@ -29,6 +29,13 @@ straight triples give 0 rather than an infinite radius), one circle fitted throu
 centreline's turning angle into pieces of constant curvature (the thesis picked the joints by
 hand for protocol A3). Tip parameters x, d, alpha follow the thesis' Fig. 2.10. Joint angles use
 the PRBM convention of :mod:`pipeline.kinematics` (the one place it is defined).
+
+Speed: the hot steps are compiled (numba; the NumPy/SciPy versions stay as the tests'
+references). Up to the ends (march, projections, the trimming loop's local fits) they give the
+references' results to the bit: the ends come from counts of arc lengths in bins, and a carved
+cloud's arc lengths sit on its grid, so a last-bit change can tip a bin count and move an end
+by a bin (up to ~1 mm on a straight, grid-aligned body). After the ends the fit is continuous
+in its input and the compiled steps agree to rounding.
 """
 
 from __future__ import annotations
