@@ -34,8 +34,9 @@ Speed: the hot steps are compiled (numba; the NumPy/SciPy versions stay as the t
 references). Up to the ends (march, projections, the trimming loop's local fits) they give the
 references' results to the bit: the ends come from counts of arc lengths in bins, and a carved
 cloud's arc lengths sit on its grid, so a last-bit change can tip a bin count and move an end
-by a bin (up to ~1 mm on a straight, grid-aligned body). After the ends the fit is continuous
-in its input and the compiled steps agree to rounding.
+and the joints by up to millimetres (a one-ulp perturbation of carved clouds of the simulated
+scenarios moved joints by up to 3 mm). After the ends the fit is continuous in its input and
+the compiled steps agree to rounding.
 """
 
 from __future__ import annotations
