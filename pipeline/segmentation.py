@@ -213,6 +213,7 @@ def segment_one(
                 f"camera {camera!r}: background is {bg.shape[1]}x{bg.shape[0]}, "
                 f"image is {img.shape[1]}x{img.shape[0]}"
             )
+        raw = None
         diff = _absdiff(img, bg)
         if cfg.blur_px > 0:
             k = cfg.blur_px | 1
@@ -220,16 +221,27 @@ def segment_one(
         if cfg.threshold_mode == "otsu":
             t_otsu, _ = cv2.threshold(diff, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
             thr = max(thr, float(t_otsu))
-        _, raw = cv2.threshold(diff, thr, 255, cv2.THRESH_BINARY)
-    H, W = raw.shape
-    n_raw, (x, y, w, h) = _count_box(raw)
+        # cv2.threshold's test on uint8 is d > floor(thr): counted and boxed on the difference
+        # itself where that can be done a word at a time; the thresholded image is then made
+        # in the box alone (outside it nothing exceeds the threshold)
+        counted = _count_box_above(diff, int(np.floor(thr)))
+        if counted is None:
+            _, raw = cv2.threshold(diff, thr, 255, cv2.THRESH_BINARY)
+    if raw is None:
+        n_raw, (x, y, w, h) = counted
+    else:
+        n_raw, (x, y, w, h) = _count_box(raw)
+    H, W = img.shape[:2]
     _check_fraction(camera, n_raw, H * W, cfg)
     mask = np.zeros((H, W), dtype=bool)
     if w == 0 or h == 0:
         return mask, 0.0
     m = cfg.roi_margin_px + max(cfg.open_px, cfg.close_px)
     x0, y0, x1, y1 = max(x - m, 0), max(y - m, 0), min(x + w + m, W), min(y + h + m, H)
-    roi = raw[y0:y1, x0:x1]
+    if raw is None:
+        _, roi = cv2.threshold(diff[y0:y1, x0:x1], thr, 255, cv2.THRESH_BINARY)
+    else:
+        roi = raw[y0:y1, x0:x1]
     if diff is not None and cfg.half_max_px > 0:
         # Edge at half the local contrast: a blurred step crosses 50% at the true edge, a fixed
         # low threshold lies in the blur's tail and fattens the silhouette by ~1 px per side.
@@ -323,28 +335,56 @@ def segment(
 # --------------------------------------------------------------------------- compiled kernels
 
 
+def _words_ok(a: np.ndarray) -> bool:
+    """A uint8 image whose rows can be read as 64-bit words (little-endian byte order)."""
+    return (
+        a.dtype == np.uint8
+        and a.ndim == 2
+        and a.flags.c_contiguous
+        and a.shape[1] % 8 == 0
+        and sys.byteorder == "little"
+    )
+
+
 def _count_box(raw: np.ndarray) -> tuple[int, tuple[int, int, int, int]]:
-    """cv2.countNonZero and cv2.boundingRect of a 0/255 uint8 image, in one compiled pass
-    over it as 64-bit words where its rows allow (a third of the two OpenCV calls' time)."""
-    words_ok = raw.flags.c_contiguous and raw.shape[1] % 8 == 0 and sys.byteorder == "little"
-    if words_ok and raw.dtype == np.uint8:
-        n, x, y, w, h = _count_box_words(raw.view(np.uint64))
+    """cv2.countNonZero and cv2.boundingRect of a uint8 image, in one compiled pass over it as
+    64-bit words where its rows allow (a third of the two OpenCV calls' time)."""
+    if _words_ok(raw):
+        n, x, y, w, h = _count_box_words(raw.view(np.uint64), 0)
         return int(n), (int(x), int(y), int(w), int(h))
     return int(cv2.countNonZero(raw)), cv2.boundingRect(raw)
 
 
+def _count_box_above(diff: np.ndarray, t: int) -> tuple[int, tuple[int, int, int, int]] | None:
+    """Count and box of the pixels of a uint8 image above t (0 <= t <= 127), in one pass over
+    it as 64-bit words; None where that does not apply."""
+    if not (0 <= t <= 127 and _words_ok(diff)):
+        return None
+    n, x, y, w, h = _count_box_words(diff.view(np.uint64), t)
+    return int(n), (int(x), int(y), int(w), int(h))
+
+
 @njit(cache=True)
-def _count_box_words(words):
-    """Count and box (x, y, w, h) of the nonzero bytes of an image viewed as (H, W / 8) uint64:
-    a row is tested a word at a time, the bytes only of its nonzero words (little-endian:
-    byte b of word q is column 8 q + b)."""
+def _count_box_words(words, t):
+    """Count and box (x, y, w, h) of the bytes above t (0 <= t <= 127) of an image viewed as
+    (H, W / 8) uint64. The eight bytes of a word are compared at once: x > t exactly where x
+    has its high bit set or (x & 0x7f) + (0x7f - t) carries into it, which stays inside the
+    byte; a word with a byte above t has that byte's high bit in the mask. Rows are tested a
+    word at a time, the bytes only of the words that hold one (little-endian: byte b of word q
+    is column 8 q + b)."""
     H, n = words.shape
+    hi = np.uint64(0x8080808080808080)
+    lo = np.uint64(0x7F7F7F7F7F7F7F7F)
+    c = np.uint64(0x0101010101010101) * np.uint64(0x7F - t)
+    ones = np.uint64(0x0101010101010101)
+    s7, s56 = np.uint64(7), np.uint64(56)
     cnt = 0
     x0, y0, x1, y1 = 8 * n, -1, -1, -1
     for r in range(H):
         acc = np.uint64(0)
         for q in range(n):
-            acc |= words[r, q]
+            x = words[r, q]
+            acc |= (x | ((x & lo) + c)) & hi
         if acc == 0:
             continue
         if y0 < 0:
@@ -352,12 +392,17 @@ def _count_box_words(words):
         y1 = r
         for q in range(n):
             x = words[r, q]
-            if x:
+            mk = (x | ((x & lo) + c)) & hi
+            if mk:
+                cnt += int(((mk >> s7) * ones) >> s56)  # bytes above t: one bit each
                 for b in range(8):
-                    if (x >> np.uint64(8 * b)) & np.uint64(0xFF):
-                        cnt += 1
+                    if (mk >> np.uint64(8 * b + 7)) & np.uint64(1):
                         x0 = min(x0, 8 * q + b)
+                        break
+                for b in range(7, -1, -1):
+                    if (mk >> np.uint64(8 * b + 7)) & np.uint64(1):
                         x1 = max(x1, 8 * q + b)
+                        break
     if cnt == 0:
         return 0, 0, 0, 0, 0
     return cnt, x0, y0, x1 - x0 + 1, y1 - y0 + 1

@@ -216,3 +216,20 @@ def test_compiled_count_box_and_areas_match_opencv(seed):
             np.testing.assert_array_equal(_label_areas(labels, nl), stats[:, cv2.CC_STAT_AREA])
     empty = np.zeros((16, 24), np.uint8)
     assert _count_box(empty) == (0, cv2.boundingRect(empty))
+
+
+def test_compiled_count_box_above_a_threshold_matches_opencv():
+    # the count and box of |image - background| > threshold, a word at a time, against
+    # cv2.threshold + countNonZero + boundingRect, for every threshold the word test takes
+    from pipeline.segmentation import _count_box_above
+
+    rng = np.random.default_rng(7)
+    for t in range(128):
+        H, W = int(rng.integers(1, 40)), 8 * int(rng.integers(1, 12))
+        d = rng.integers(0, 256, (H, W)).astype(np.uint8)
+        if t % 2:
+            d[rng.random((H, W)) > 0.02] = 0  # sparse, as a difference image
+        _, raw = cv2.threshold(d, t + 0.5, 255, cv2.THRESH_BINARY)  # d > floor(t + 0.5)
+        assert _count_box_above(d, t) == (cv2.countNonZero(raw), cv2.boundingRect(raw))
+    assert _count_box_above(d, 128) is None  # above 127: OpenCV's path
+    assert _count_box_above(np.zeros((4, 12), np.uint8), 10) is None  # rows not whole words
