@@ -7,8 +7,9 @@ never below the fixed one) for detection, the edge placed at half the local cont
 body), then connected components: a catheter is one body, so the largest component is kept
 with the others that are at least ``min_fraction_of_largest`` of it (a magnet separated from
 the body by a specular highlight), never more than ``max_components``, and nothing smaller
-than ``min_area_px``. Morphology and components run only in the bounding box of the
-foreground (plus a margin), which is what keeps a 1936x1216 pair in a few milliseconds.
+than ``min_area_px``. Over the full image only the difference is taken, and the foreground
+counted and boxed (compiled, eight pixels at a time); the threshold, morphology and components
+run in the box (plus a margin) alone, which keeps a 1936x1216 pair in about 4 ms on one core.
 
 The background comes from ``images/background_<cam>.png`` or, when a recording has none, from
 :class:`BackgroundModel`: the per-pixel median of the first frames, which is the empty scene as
