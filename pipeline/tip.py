@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from calibration import Camera
@@ -93,6 +94,48 @@ def _rim_world(tip: np.ndarray, u: np.ndarray, r: float, length: float) -> np.nd
 
 
 def _edge_distance(pts: np.ndarray, hull: np.ndarray, centre: np.ndarray, ang: np.ndarray):
+    """:func:`_edge_distance_numpy` compiled (the same arithmetic, point by point)."""
+    return _edge_distance_nb(
+        np.ascontiguousarray(pts, dtype=np.float64),
+        np.ascontiguousarray(hull, dtype=np.float64),
+        float(centre[0]),
+        float(centre[1]),
+        np.ascontiguousarray(ang, dtype=np.float64),
+    )
+
+
+@njit(cache=True)
+def _edge_distance_nb(pts, hull, cx0, cy0, ang):
+    n, H = pts.shape[0], hull.shape[0]
+    dist = np.empty(n)
+    edge = np.empty(n, np.int64)
+    tt = np.empty(n)
+    e_best = np.empty((n, 2))
+    for i in range(n):
+        px, py = pts[i, 0], pts[i, 1]
+        k = np.searchsorted(ang, np.arctan2(py - cy0, px - cx0)) - 1
+        best, bj, bt, bwx, bwy = np.inf, 0, 0.0, 0.0, 0.0
+        for o in (-1, 0, 1):
+            c = (k + o) % H
+            c1 = (c + 1) % H
+            ex, ey = hull[c1, 0] - hull[c, 0], hull[c1, 1] - hull[c, 1]
+            ee = max(ex * ex + ey * ey, 1e-300)
+            wx, wy = px - hull[c, 0], py - hull[c, 1]
+            t = min(max((wx * ex + wy * ey) / ee, 0.0), 1.0)
+            dx, dy = wx - t * ex, wy - t * ey
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, bj, bt, bwx, bwy = d2, c, t, wx, wy
+        ex, ey = hull[(bj + 1) % H, 0] - hull[bj, 0], hull[(bj + 1) % H, 1] - hull[bj, 1]
+        d = np.sqrt(best)
+        # vertices by increasing angle (image y down): the inside is where cross(e, w) > 0
+        dist[i] = -d if ex * bwy - ey * bwx > 0 else d
+        edge[i], tt[i] = bj, bt
+        e_best[i, 0], e_best[i, 1] = ex, ey
+    return dist, edge, tt, e_best
+
+
+def _edge_distance_numpy(pts: np.ndarray, hull: np.ndarray, centre: np.ndarray, ang: np.ndarray):
     """Signed distance (px, positive outside) of points (N, 2) to a convex polygon, the
     nearest edge (i, i + 1), the position on it (0..1) and the edge vector (N, 2).
 
@@ -127,7 +170,47 @@ _NEIGHBOURS = np.array([[-1, 0, 1]])
 
 
 def _cracks(mask: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-    """Boundary crack midpoints (N, 2) (x, y pixel coordinates) inside the ROI [x0, x1) x [y0, y1)."""
+    """Boundary crack midpoints (N, 2) (x, y pixel coordinates) inside the ROI [x0, x1) x [y0, y1):
+    those between horizontal neighbours (row by row), then those between vertical ones."""
+    m = np.asarray(mask[y0:y1, x0:x1], dtype=bool)
+    if m.size == 0:
+        return np.zeros((0, 2))
+    return _cracks_nb(m, float(x0), float(y0))
+
+
+@njit(cache=True)
+def _cracks_nb(m, x0, y0):
+    """:func:`_cracks_numpy` compiled: one pass to count, one to fill, in the same order."""
+    h, w = m.shape
+    n = 0
+    for y in range(h):
+        for x in range(w - 1):
+            if m[y, x] != m[y, x + 1]:
+                n += 1
+    nv = 0
+    for y in range(h - 1):
+        for x in range(w):
+            if m[y, x] != m[y + 1, x]:
+                nv += 1
+    out = np.empty((n + nv, 2))
+    i = 0
+    for y in range(h):
+        for x in range(w - 1):
+            if m[y, x] != m[y, x + 1]:
+                out[i, 0] = x + 0.5 + x0
+                out[i, 1] = y + y0
+                i += 1
+    for y in range(h - 1):
+        for x in range(w):
+            if m[y, x] != m[y + 1, x]:
+                out[i, 0] = x + x0
+                out[i, 1] = y + 0.5 + y0
+                i += 1
+    return out
+
+
+def _cracks_numpy(mask: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """Reference of :func:`_cracks` (NumPy), kept for the tests."""
     m = np.asarray(mask[y0:y1, x0:x1], dtype=bool)
     hy, hx = np.nonzero(m[:, 1:] != m[:, :-1])
     vy, vx = np.nonzero(m[1:, :] != m[:-1, :])

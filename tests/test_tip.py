@@ -140,3 +140,37 @@ def test_helix_refined_tip_beats_the_fit(helix):
     assert rms_a < rms_b
     assert rms_a < 0.02e-3
     assert after.max() < 0.04e-3
+
+
+def test_compiled_cracks_match_the_numpy_reference():
+    """The compiled outline extraction gives the NumPy version's points in the same order,
+    on random blobs, an empty ROI and a full one."""
+    from pipeline.tip import _cracks, _cracks_numpy
+
+    rng = np.random.default_rng(0)
+    mask = rng.random((120, 160)) > 0.6
+    for roi in [(0, 0, 160, 120), (13, 7, 90, 61), (40, 40, 41, 41), (5, 5, 5, 9)]:
+        np.testing.assert_array_equal(_cracks(mask, *roi), _cracks_numpy(mask, *roi).reshape(-1, 2))
+    full = np.ones((30, 30), bool)
+    assert _cracks(full, 0, 0, 30, 30).shape == (0, 2)
+
+
+def test_compiled_edge_distance_matches_the_numpy_reference():
+    """Signed distances to a convex polygon: the compiled version against the NumPy one."""
+    import cv2
+
+    from pipeline.tip import _edge_distance, _edge_distance_numpy
+
+    rng = np.random.default_rng(3)
+    ring = rng.normal(size=(40, 2)) * [60.0, 25.0] + [300.0, 200.0]
+    idx = cv2.convexHull(ring.astype(np.float32), returnPoints=False)[:, 0]
+    c = ring[idx].mean(axis=0)
+    ang = np.arctan2(ring[idx, 1] - c[1], ring[idx, 0] - c[0])
+    order = np.argsort(ang)
+    hull, ang = ring[idx][order], ang[order]
+    pts = rng.uniform([150, 100], [450, 300], size=(2000, 2))
+    got = _edge_distance(pts, hull, c, ang)
+    ref = _edge_distance_numpy(pts, hull, c, ang)
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-9)
+    assert (got[0] < 0).any() and (got[0] > 0).any()
