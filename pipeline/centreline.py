@@ -193,10 +193,12 @@ def refine_centreline(
     magnet: tuple[np.ndarray, np.ndarray] | None = None,
     step_m: float = 0.5e-3,
     iterations: int = 3,
-    gate_px: tuple[float, ...] = (6.0, 3.0, 2.0),
+    gate_px: tuple[float, ...] = (10.0, 4.0, 2.0),
     smooth_length_m: float = 0.25e-3,
     min_coverage: float = 0.5,
     refine_ends: bool = True,
+    max_shift_m: float = 1e-3,
+    max_rms_px: float = 1.0,
 ) -> CentrelineRefinement:
     """Refine a fitted centreline (K, 3) world m, base first, against the silhouettes.
 
@@ -205,12 +207,17 @@ def refine_centreline(
     which the body's end is joined; without it the input's magnet part is kept.
     ``step_m``: spacing of the refined samples. ``gate_px``: outline points farther than this
     from the expected band edge are ignored, one value per iteration (the last repeats).
-    ``smooth_length_m``: the corrections' second differences are weighed so that over this
-    length they cost as much as a sample's midlines (a correlation length: it bridges samples
-    no camera measures without smoothing the shape itself). ``refine_ends``: move the base
-    (and a magnet-less distal end) along the body to its end face in the silhouettes, where
-    the silhouette ends there (a body that continues into a sheath keeps the start's). Raises ``ValueError`` when fewer than two cameras
-    measure at least ``min_coverage`` of the body's samples.
+    ``smooth_length_m``: the shape's second differences are weighed so that over this length
+    they cost as much as a sample's midlines (it bridges samples no camera measures, and a
+    circle's second differences are constant, so it does not bend a bend).
+    ``refine_ends``: move the base (and a magnet-less distal end) along the body to its end
+    face in the silhouettes, where the silhouette ends there (a body that continues into a
+    sheath keeps the start's). ``max_shift_m``, ``max_rms_px``: a refinement that moved the
+    body further than this (RMS) from its start, or whose midlines still misfit a camera by
+    more, is refused.
+
+    Raises ``ValueError`` when fewer than two cameras measure at least ``min_coverage`` of
+    the body's samples, or a refinement is refused.
     """
     C = np.asarray(centerline_world, dtype=np.float64)
     if C.ndim != 2 or C.shape[1] != 3 or C.shape[0] < 4 or not np.all(np.isfinite(C)):
@@ -350,14 +357,39 @@ def refine_centreline(
     else:
         tail = C[s > s_body + 1e-12]
     out = np.vstack([P, tail])
+    shift = float(np.sqrt(np.mean(_distance_to_polyline(P, P0) ** 2)))
+    worst = max(stats, key=lambda k: stats[k][0] if np.isfinite(stats[k][0]) else -1.0)
+    # a start within the carved cloud's ~0.3 mm moves by that much; a body that went further,
+    # or whose midlines still misfit by a pixel, followed some other outline
+    if shift > max_shift_m:
+        raise ValueError(
+            f"refine_centreline: the body moved {1e3 * shift:.2f} mm RMS from its start "
+            f"(> {1e3 * max_shift_m:g} mm): the silhouettes' band is not the fitted body's"
+        )
+    if stats[worst][0] > max_rms_px:
+        raise ValueError(
+            f"refine_centreline: camera {worst!r}: the midlines misfit by "
+            f"{stats[worst][0]:.2f} px RMS (> {max_rms_px:g} px)"
+        )
     return CentrelineRefinement(
         centerline_world=out,
         rms_px={k: v[0] for k, v in stats.items()},
         coverage={k: v[1] for k, v in stats.items()},
         edge_noise_px={k: v[2] for k, v in stats.items()},
-        shift_rms_m=float(np.sqrt(np.mean(np.sum((P - P0) ** 2, axis=1)))),
+        shift_rms_m=shift,
         iterations=it,
     )
+
+
+def _distance_to_polyline(X: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Distance (m) of points X (N, 3) to the polyline C (M, 3)."""
+    a, ab = C[:-1], np.diff(C, axis=0)
+    w = X[:, None, :] - a[None]
+    t = np.clip(
+        np.einsum("nmk,mk->nm", w, ab) / np.maximum(np.einsum("mk,mk->m", ab, ab), 1e-300), 0, 1
+    )
+    d = w - t[:, :, None] * ab[None]
+    return np.sqrt(np.min(np.einsum("nmk,nmk->nm", d, d), axis=1))
 
 
 def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:

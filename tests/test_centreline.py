@@ -230,3 +230,32 @@ def test_the_ends_move_to_their_end_faces(rig, base_shift_m):
             assert e0 < bound and e1 < bound
         else:  # without the end faces the ends stay where the start put them
             assert e0 > bound and e1 > bound
+
+
+def test_a_start_on_another_outline_is_refused(rig):
+    """A start 1.5 mm beside the body (beside its band in both views, but near enough for some
+    outline points to pass the gates) must not be "refined" onto the wrong edge."""
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(0), 0.0) + np.array([0.0, 1.5e-3, 1.5e-3])
+    with pytest.raises(ValueError, match="refine_centreline"):
+        refine_centreline(start, masks, rig.cameras, cat)
+
+
+def test_capture_range(rig):
+    """A start 0.7 mm beside the body all along (twice the carved fit's usual error) still
+    converges onto it: the first gate is 10 px (~0.7 mm)."""
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(0), 0.0)
+    T = np.gradient(start, axis=0)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    side = np.cross(T, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    side = (side + np.cross(T, side)) / np.sqrt(2.0)  # across the body, in both views
+    res = refine_centreline(start + 0.7e-3 * side, masks, rig.cameras, cat)
+    C = res.centerline_world
+    sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    assert _distance(pts, C[sc <= sc[-1] - cat.magnet_length_m - 2e-3]).mean() < 10e-6
