@@ -299,6 +299,35 @@ def _track_centreline(
     return C
 
 
+def _track_centreline_fast(
+    P,
+    start,
+    direction,
+    step,
+    kernel_m,
+    max_turn_rad,
+    body_length_m,
+    length_m,
+    section_m,
+    magnet_section_m,
+) -> np.ndarray | None:
+    """:func:`_track_centreline` compiled (:func:`_track_centreline_nb`), the same arguments."""
+    C = _track_centreline_nb(
+        np.ascontiguousarray(P, dtype=np.float64),
+        _SLOPE_WEIGHTS,
+        np.ascontiguousarray(start, dtype=np.float64),
+        np.ascontiguousarray(direction, dtype=np.float64),
+        float(step),
+        float(kernel_m),
+        float(max_turn_rad),
+        float(body_length_m),
+        float(length_m),
+        float(section_m),
+        float(magnet_section_m),
+    )
+    return None if C.shape[0] == 0 else C
+
+
 def _geodesic_centreline(
     P: np.ndarray, base: np.ndarray, voxel: float, step: float
 ) -> np.ndarray | None:
@@ -428,19 +457,18 @@ def filter_cloud(
                 if cfg.magnet_sections
                 else 0.0
             )
-            C = _track_centreline_nb(
-                np.ascontiguousarray(Pk),
-                np.ascontiguousarray(base, dtype=np.float64),
-                np.ascontiguousarray(T[:3, 2]),
-                float(cfg.centreline_step_m),
-                float(r_body + cfg.track_kernel_voxels * voxel),
-                float(cfg.track_max_turn_rad),
-                float(np.inf if catheter is None else catheter.body_length_m),
-                float(np.inf if catheter is None else catheter.length_m),
-                float(section_m),
-                float(magnet_section_m),
+            C = _track_centreline_fast(
+                Pk,
+                base,
+                T[:3, 2],
+                cfg.centreline_step_m,
+                r_body + cfg.track_kernel_voxels * voxel,
+                cfg.track_max_turn_rad,
+                np.inf if catheter is None else catheter.body_length_m,
+                np.inf if catheter is None else catheter.length_m,
+                section_m,
+                magnet_section_m,
             )
-            C = None if C.shape[0] == 0 else C
         else:
             C = _geodesic_centreline(Pk, start, voxel, cfg.centreline_step_m)
         if C is not None:
@@ -480,6 +508,20 @@ def filter_cloud(
 # over the cloud (a few thousand points: cheaper than a KD-tree query from Python).
 
 
+def _slope_weights(k_max: int = 6) -> np.ndarray:
+    """Row k (3 <= k <= k_max): the weights of the slope at t = 0 of the least-squares
+    quadratic through k values at t = -k + 1, ..., 0 (the linear row of the Vandermonde's
+    pseudo-inverse), as np.polyfit(t, y, 2)[1] = weights @ y."""
+    W = np.zeros((k_max + 1, k_max))
+    for k in range(3, k_max + 1):
+        t = np.arange(-k + 1, 1, dtype=np.float64)
+        W[k, :k] = np.linalg.pinv(np.vander(t, 3))[1]
+    return W
+
+
+_SLOPE_WEIGHTS = _slope_weights()
+
+
 @njit(cache=True)
 def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
     """Indices of the points within r of p (as cKDTree.query_ball_point) into out; count.
@@ -501,6 +543,7 @@ def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
 @njit(cache=True)
 def _track_centreline_nb(
     P_in,
+    slope_weights,
     start,
     direction,
     step,
@@ -542,16 +585,14 @@ def _track_centreline_nb(
             straight = True
             k = min(n_out, 6)
             if k >= 3:
-                # np.polyfit(t, out[-k:], 2)[1]: least squares on the column-scaled Vandermonde
-                A = np.empty((k, 3))
+                # np.polyfit(t, out[-k:], 2)[1] (t = (i - k + 1) step): the least-squares slope
+                # at t = 0 is a fixed combination of the k centres (_SLOPE_WEIGHTS), over step
+                d0 = d1 = d2 = 0.0
                 for i in range(k):
-                    t = (i - k + 1) * step
-                    A[i, 0], A[i, 1], A[i, 2] = t * t, t, 1.0
-                scale = np.sqrt((A * A).sum(axis=0))
-                A = A / scale
-                Y = out[n_out - k : n_out].copy()
-                coef = np.linalg.lstsq(A, Y, k * 2.220446049250313e-16)[0]
-                d0, d1, d2 = coef[1, 0] / scale[1], coef[1, 1] / scale[1], coef[1, 2] / scale[1]
+                    wi = slope_weights[k, i] / step
+                    d0 += wi * out[n_out - k + i, 0]
+                    d1 += wi * out[n_out - k + i, 1]
+                    d2 += wi * out[n_out - k + i, 2]
                 nd = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
                 u0, u1, u2 = d0 / nd, d1 / nd, d2 / nd
         p0, p1, p2 = c0 + step * u0, c1 + step * u1, c2 + step * u2

@@ -197,7 +197,7 @@ def test_compiled_track_matches_numpy_reference(bend_deg, azimuth_deg, sections)
     # filter_cloud runs the numba track; the NumPy/cKDTree one (_track_centreline) is its
     # reference: the same centres on two-view hulls with ghost volume in the bend and stray
     # points, with the clean-section test and magnet sections or the kernel alone
-    from pipeline.filtering import _track_centreline, _track_centreline_nb
+    from pipeline.filtering import _track_centreline, _track_centreline_fast
 
     cat = bigmag_catheter()
     _s, _C, H = two_view_hull(bend_deg, azimuth_deg, cat)
@@ -218,19 +218,19 @@ def test_compiled_track_matches_numpy_reference(bend_deg, azimuth_deg, sections)
         (max(r_mag, r_body) + VOXEL / 2) * math.sqrt(2) + 2 * VOXEL if sections else 0.0,
     )
     ref = _track_centreline(*args)
-    got = _track_centreline_nb(*args)
+    got = _track_centreline_fast(*args)
     assert ref is not None and ref.shape[0] >= 20
-    assert got.shape == ref.shape
+    assert got is not None and got.shape == ref.shape
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 def test_compiled_track_none_without_points_at_the_base():
-    from pipeline.filtering import _track_centreline, _track_centreline_nb
+    from pipeline.filtering import _track_centreline, _track_centreline_fast
 
     P = np.random.default_rng(1).normal(0.03, 1e-3, (200, 3))
     args = (P, np.zeros(3), np.array([1.0, 0, 0]), 1e-3, 1.4e-3, 0.35, 0.045, 0.05, 2e-3, 4e-3)
     assert _track_centreline(*args) is None
-    assert _track_centreline_nb(*args).shape == (0, 3)
+    assert _track_centreline_fast(*args) is None
 
 
 @pytest.mark.parametrize("seed", range(4))
