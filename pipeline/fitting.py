@@ -136,7 +136,8 @@ def _circle_radius(points: np.ndarray) -> float:
     P = np.ascontiguousarray(points, dtype=np.float64)
     if P.shape[0] < 3:
         raise ValueError(f"a circle needs at least 3 points, got {P.shape[0]}")
-    return float(_circle_radius_nb(P))
+    r = float(_circle_radius_nb(P))
+    return fit_circle(P)[2] if r < 0 else r
 
 
 def _line_fit(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -1626,12 +1627,9 @@ def _circle_radius_nb(P):
     )
     rhs = np.array([x @ z, y @ z, z.sum()])
     det = np.linalg.det(A)
-    if det != 0.0 and np.isfinite(det):
-        sol = np.linalg.solve(A, rhs)
-    else:  # fit_circle's LinAlgError branch: least squares on the design matrix
-        M = np.empty((k, 3))
-        M[:, 0], M[:, 1], M[:, 2] = x, y, 1.0
-        sol = np.linalg.lstsq(M, z)[0]
+    if det == 0.0 or not np.isfinite(det):
+        return -1.0  # singular: fit_circle's least-squares branch, from Python
+    sol = np.linalg.solve(A, rhs)
     cx, cy = sol[0] / 2, sol[1] / 2
     r = np.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
     cx, cy, r = _nb_circle_gauss_newton(x, y, cx, cy, r)
