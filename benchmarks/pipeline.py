@@ -1,7 +1,8 @@
 """Per-stage and whole-frame times of the vision chain on the sample recording.
 
 Stages: segmentation (OpenCV), carving (C++), filtering and fitting (NumPy/SciPy, numba), as
-``pipeline/run.py`` composes them, on decoded 1936x1216 image pairs held in memory and, for
+``pipeline/run.py`` composes them, then the refinement from the silhouettes (tip and
+centreline, timed apart: the issue's target counts the first four), on decoded 1936x1216 image pairs held in memory and, for
 the whole frame, also with PNG decoding; two untimed warm-up frames first (numba compiles or
 loads its kernels on first call). Peers measured in the same run:
 
@@ -32,6 +33,7 @@ from pipeline.config import Config
 from pipeline.filtering import filter_cloud
 from pipeline.fitting import fit_links, fit_links_thesis
 from pipeline.recording import open_recording
+from pipeline.run import refine_fit
 from pipeline.segmentation import BackgroundModel, segment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,9 +99,13 @@ def main() -> None:
         filt = filter_cloud(
             cloud, cfg.filtering, T_world_base=rec.T_world_base, catheter=rec.catheter
         )
-        fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
+        fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
+        refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
 
-    T = {k: [] for k in ("segmentation", "carving", "filtering", "fitting", "frame")}
+    T = {
+        k: []
+        for k in ("segmentation", "carving", "filtering", "fitting", "frame", "refinement", "full")
+    }
     peers = {"seg_numpy": [], "filter_o3d_only": [], "fit_thesis": []}
     n_points = []
     for _ in range(args.repeat):
@@ -122,12 +128,17 @@ def main() -> None:
             t3 = time.perf_counter()
             fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
             t4 = time.perf_counter()
+            # the silhouette refinement (tip, then centreline), as the run loop follows it
+            refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
+            t5 = time.perf_counter()
             for k, a, b in (
                 ("segmentation", t0, t1),
                 ("carving", t1, t2),
                 ("filtering", t2, t3),
                 ("fitting", t3, t4),
                 ("frame", t0, t4),
+                ("refinement", t4, t5),
+                ("full", t0, t5),
             ):
                 T[k].append(b - a)
             n_points.append(len(cloud))
@@ -160,6 +171,7 @@ def main() -> None:
     res["frames_per_s_with_png"] = 1e3 / res["frame_with_png_median_ms"]
     res["target_frames_per_s"] = 50.0
     res["target_met"] = bool(res["frames_per_s_decoded"] >= 50.0)
+    res["frames_per_s_full_decoded"] = 1e3 / res["full_median_ms"]
     for k, v in peers.items():
         res[f"peer_{k}_median_ms"] = _median_ms(v)
     res["ratio_seg_ours_over_numpy"] = (
@@ -180,6 +192,12 @@ def main() -> None:
     )
     for k in ("segmentation", "carving", "filtering", "fitting", "frame"):
         print(f"  {k:13s} {res[f'{k}_median_ms']:8.2f} ms")
+    print(
+        f"  + refinement  {res['refinement_median_ms']:8.2f} ms (tip and centreline from the silhouettes)"
+    )
+    print(
+        f"  full frame    {res['full_median_ms']:8.2f} ms ({res['frames_per_s_full_decoded']:.1f} frames/s decoded)"
+    )
     print(f"  png decode    {res['png_decode_pair_median_ms']:8.2f} ms per pair")
     print(
         f"  frames/s: {res['frames_per_s_decoded']:.1f} decoded, {res['frames_per_s_with_png']:.1f} with PNG (target 50)"
