@@ -628,7 +628,8 @@ def run_recording(
     with (logger_factory or default_logger)(out, config) as logger:
         log_run_start(logger, rec, config, recording_path, _first_t_ns(rec))
         st = make_stages(rec, config, logger)
-        vision = [vision_step(frame, st) for frame in _progress(rec, progress, "vision")]
+        frames = _prefetched(rec)
+        vision = [vision_step(frame, st) for frame in _progress(rec, progress, "vision", frames)]
         info: dict = {}
         results = estimate_sequence(recording_path, vision, config, logger=logger, info=info)
         for v, r in zip(vision, results, strict=True):
@@ -653,10 +654,59 @@ def default_logger(out: Path, config: Config) -> Logger:
     return McapLogger(out / "run.mcap", config.logging)
 
 
-def _progress(rec, enabled: bool, what: str):
+def _progress(rec, enabled: bool, what: str, items=None):
+    items = rec if items is None else items
     if not enabled:
-        yield from rec
+        yield from items
         return
     from tqdm import tqdm
 
-    yield from tqdm(rec, total=len(rec), desc=f"{rec.name}: {what}", unit="frame")
+    yield from tqdm(items, total=len(rec), desc=f"{rec.name}: {what}", unit="frame")
+
+
+def _prefetched(items: Iterable, ahead: int = 3):
+    """``items`` read by a background thread, up to ``ahead`` in advance, in order.
+
+    Reading a frame is mostly PNG decoding (~37 ms a 1936x1216 pair), which releases the GIL:
+    on a second core it overlaps the vision stages of the frame before. An exception of the
+    reader is raised here, where the frame would have been; leaving early stops the reader.
+    """
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=ahead)
+    stop = threading.Event()
+    done = object()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read():
+        try:
+            for x in items:
+                if not put((True, x)):
+                    return
+        except BaseException as e:  # handed to the consumer
+            put((False, e))
+            return
+        put((True, done))
+
+    t = threading.Thread(target=read, name="cathtrack-reader", daemon=True)
+    t.start()
+    try:
+        while True:
+            ok, x = q.get()
+            if not ok:
+                raise x
+            if x is done:
+                return
+            yield x
+    finally:
+        stop.set()
+        t.join(timeout=5.0)

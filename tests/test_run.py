@@ -131,3 +131,38 @@ def test_identified_estimators_and_compliance_file(tmp_path):
         for k in ("tip_x_m", "tip_y_m", "tip_z_m"):
             assert float(row[k]) == pytest.approx(float(a[key][k]), abs=1e-12), key
     assert ok > len(b) // 2
+
+
+def test_prefetched_frames_keep_order_errors_and_stop():
+    """The run loop's reader thread: items in order; a reader error is raised where the item
+    would have been (after the ones before it); leaving early stops the reader."""
+    import threading
+
+    from pipeline.run import _prefetched
+
+    assert list(_prefetched(iter(range(50)), ahead=3)) == list(range(50))
+
+    def failing():
+        yield from range(5)
+        raise OSError("frame 5: unreadable")
+
+    got = []
+    with pytest.raises(OSError, match="frame 5"):
+        for x in _prefetched(failing()):
+            got.append(x)
+    assert got == list(range(5))
+
+    pulled = []
+
+    def endless():
+        i = 0
+        while True:
+            pulled.append(i)
+            yield i
+            i += 1
+
+    it = _prefetched(endless(), ahead=2)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    it.close()
+    assert not any(t.name == "cathtrack-reader" and t.is_alive() for t in threading.enumerate())
+    assert len(pulled) <= 3 + 2 + 1  # read ahead by at most the queue and one in hand
