@@ -333,8 +333,11 @@ def build_estimators(
             noise_tip, kin_m = tip_noise_m(rec, vision, fits, model, delay_frames)
             if sigma is None:
                 sigma = vision_noise_rad(rec, vision, fits, model, delay_frames)
-                if np.isfinite(kin_m):  # the chain's mismatch, spread over the body's length
-                    sigma = float(np.hypot(sigma, kin_m / cat.length_m))
+                if np.isfinite(kin_m):
+                    # the chain's mismatch, as angle noise: the chain's tip moves ~0.6 L per
+                    # radian of all its joints, so 3 kin / L covers the mismatch at the tip
+                    # at ~2 sigma, where the chi-square gate would otherwise refuse the frame
+                    sigma = float(np.hypot(sigma, 3.0 * kin_m / cat.length_m))
             if tip_std is None:
                 # the frame-to-frame scatter bounds the noise from above (it also holds the
                 # change of the model's error between frames, large in a sparse recording):
