@@ -48,6 +48,15 @@ def test_run_folder_holds_results_summary_config_and_mcap(recording, tmp_path):
     assert {r["estimator"] for r in rows} == {"vision", "prbm_initial", "prbm_physics"}
     assert len(rows) == 3 * n
     assert summary["processed"] == n and summary["dropped"] == []
+    # the silhouette refinements, which replay reads back (it has no images to redo them)
+    from pipeline.logger.reader import read_summary
+
+    s = read_summary(run / "run.mcap")
+    counts = {
+        ch.topic: s.statistics.channel_message_counts.get(cid, 0) for cid, ch in s.channels.items()
+    }
+    assert counts.get("/fit/tip_refined") == n
+    assert counts.get("/fit/centreline_refined") == n
 
 
 def test_vision_tip_matches_truth(recording, tmp_path):
@@ -166,3 +175,37 @@ def test_prefetched_frames_keep_order_errors_and_stop():
     it.close()
     assert not any(t.name == "cathtrack-reader" and t.is_alive() for t in threading.enumerate())
     assert len(pulled) <= 3 + 2 + 1  # read ahead by at most the queue and one in hand
+
+
+def test_the_chain_sits_on_the_silhouette_refined_centreline(recording):
+    """The run's link fit is placed on the centreline refined from the silhouettes: on the
+    helix frames its joints are within 0.03 mm of the true centreline (measured 0.007 mm), and
+    at least three times closer than the carved cloud's own fit ([fitting] refine_centreline =
+    false; measured 0.11 mm)."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.run import vision_frames
+
+    def joint_errors(cfg):
+        out = vision_frames(recording, list(range(5)), cfg)
+        errs = []
+        for v in out:
+            assert v.status == "ok", v.reason
+            C = v.truth_centerline_world
+            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+            u = np.linspace(0.0, s[-1], 20001)
+            dense = np.column_stack([np.interp(u, s, C[:, a]) for a in range(3)])
+            errs.append(cKDTree(dense).query(v.fit.joints_world)[0])
+        return out, np.concatenate(errs)
+
+    refined, e_ref = joint_errors(_config())
+    assert all(v.centerline_refined_world is not None for v in refined)
+    cfg = _config()
+    cfg.fitting.refine_centreline = False
+    carved, e_carved = joint_errors(cfg)
+    assert all(v.centerline_refined_world is None for v in carved)
+    print(
+        f"joints vs truth: refined {1e3 * e_ref.mean():.4f} mm, carved {1e3 * e_carved.mean():.4f}"
+    )
+    assert e_ref.mean() < 0.03e-3
+    assert e_ref.mean() < e_carved.mean() / 3
