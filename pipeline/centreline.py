@@ -24,7 +24,13 @@ px) and the cameras are calibrated, so this module measures the axis in them, as
   over 3 mm).
 
 Only the flexible body is refined (the magnet is wider and rigid: :mod:`pipeline.tip`); its
-distal end is joined to the magnet's proximal cap when that pose is known.
+distal end is joined to the magnet's proximal cap, tangentially, when that pose is known. The
+base (and the distal end of a catheter without a magnet) is moved along the body to its end
+face: the outline of a disc, a half-ellipse whose offset from the disc's centre is known.
+
+Measured: on exact renders the body comes within 3.5-8 um on average of the truth from starts
+wandering 0.2 mm (tests/test_centreline.py); in ``cathtrack validate vision`` the 60 deg arc's
+radius is within 0.07 % and the helix tip within 0.007 mm RMS.
 """
 
 from __future__ import annotations
@@ -307,9 +313,9 @@ def refine_centreline(
         # hold the tangential component (the band does not observe it), weakly: the ends'
         # constraints may stretch the body
         A += 1e-3 * wt * T[:, :, None] * T[:, None, :]
-        # the base stays where the fitter put it along the body (its lateral position is
-        # measured like any sample's); the direction is a 3 mm chord, as a wandering start's
-        # local tangent would pin a lateral error in place
+        # the base stays where it is along the body (the start's, or its end face's; across
+        # the body it follows its neighbours); the direction is a 3 mm chord, as a wandering
+        # start's local tangent would pin a lateral error in place
         t0 = P[min(n - 1, round(3e-3 / step_m))] - P[0]
         t0 /= np.linalg.norm(t0)
         A[0] += 1e2 * wt * np.outer(t0, t0)
