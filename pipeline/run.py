@@ -569,6 +569,20 @@ def _fit_metrics(fit: LinkFit) -> dict[str, float]:
     return m
 
 
+def _refinement_summary(vision: Sequence[VisionOutput]) -> dict:
+    """How many tracked frames the silhouettes refined (tip, centreline), and the medians of
+    their misfits (px): a run whose frames fall back to the carved fit shows it here."""
+    ok = [v for v in vision if v.status == "ok"]
+    out: dict = {"frames_ok": len(ok)}
+    for what in ("tip", "centreline"):
+        rms = [
+            v.metrics[f"{what}_refine_rms_px"] for v in ok if f"{what}_refine_rms_px" in v.metrics
+        ]
+        out[what] = len(rms)
+        out[f"{what}_rms_px_median"] = float(np.median(rms)) if rms else None
+    return out
+
+
 def finish_run(
     recording_path,
     out_dir,
@@ -587,6 +601,7 @@ def finish_run(
     summary = summarize(rec.name, results, fingerprint(recording_path, config))
     info = info or {}
     summary["notes"] = list(info.get("notes", []))
+    summary["refined"] = _refinement_summary(vision)
     if "identification" in info:
         ident = info["identification"]
         summary["identification"] = {

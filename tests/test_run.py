@@ -57,6 +57,9 @@ def test_run_folder_holds_results_summary_config_and_mcap(recording, tmp_path):
     }
     assert counts.get("/fit/tip_refined") == n
     assert counts.get("/fit/centreline_refined") == n
+    refined = summary["refined"]
+    assert refined["frames_ok"] == refined["tip"] == refined["centreline"] == n
+    assert 0 < refined["centreline_rms_px_median"] < 1.0  # the refusal bound
 
 
 def test_vision_tip_matches_truth(recording, tmp_path):
