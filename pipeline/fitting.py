@@ -274,13 +274,8 @@ def _local_quadratic_compiled(s, P, lo: float, hi: float, step: float, h: float)
     of the ill-conditioned end windows), not to the bit. :func:`fit_links` uses it only once
     the ends are fixed, where the fit is continuous in its input; before, the ends come from
     counts of grid-quantised arc lengths in bins, which a last-bit change can tip."""
-    nk = max(2, int(np.ceil((hi - lo) / step)) + 1)
-    knots = np.linspace(lo, hi, nk)
-    step = knots[1] - knots[0]
-    sub = 4
-    db = step / sub
-    W = max(2, int(np.ceil(h / db)))
-    h = W * db
+    knots, step, sub, db, W, h = _lq_grid(lo, hi, step, h)
+    nk = knots.size
     beta, ok = _lq_windows_nb(
         np.ascontiguousarray(s, dtype=np.float64),
         np.ascontiguousarray(P, dtype=np.float64),
@@ -297,14 +292,21 @@ def _local_quadratic_compiled(s, P, lo: float, hi: float, step: float, h: float)
     return knots, C, D
 
 
-def _local_quadratic_from(bins, s, P, lo, hi, step, h):
+def _lq_grid(lo: float, hi: float, step: float, h: float):
+    """The local fit's grid: knots from lo to hi about ``step`` apart, ``sub`` bins per knot
+    step of width ``db``, and the window's half-width ``h`` rounded up to ``W`` bins."""
     nk = max(2, int(np.ceil((hi - lo) / step)) + 1)
     knots = np.linspace(lo, hi, nk)
     step = knots[1] - knots[0]
     sub = 4
     db = step / sub
     W = max(2, int(np.ceil(h / db)))
-    h = W * db
+    return knots, step, sub, db, W, W * db
+
+
+def _local_quadratic_from(bins, s, P, lo, hi, step, h):
+    knots, step, sub, db, W, h = _lq_grid(lo, hi, step, h)
+    nk = knots.size
     last = (nk - 1) * sub
     S, T = bins(s, P, float(lo), float(db), W, last)
     o = np.arange(-W, W + 1)
