@@ -3,7 +3,8 @@
 A run has two passes, so that it splits cleanly over a Dask cluster (pipeline/batch.py):
 
 1. :func:`vision_frames`: the frame-independent stages (segmentation, carving, filtering,
-   fitting), one frame at a time; any chunk of frames can run on any worker.
+   fitting, then the tip and centreline refined from the silhouettes), one frame at a time;
+   any chunk of frames can run on any worker.
 2. :func:`estimate_sequence`: the stateful stages in frame order (moving average across frames,
    compliance identification, the warm-started PRBM, the observers).
 
@@ -273,7 +274,8 @@ def _tip_off_the_body(fit, masks, cameras, cat, cl: CentrelineRefinement, reason
 
 
 def vision_step(frame: Frame, st: Stages) -> VisionOutput:
-    """Segmentation -> carving -> filtering -> fitting for one frame; never raises on bad data."""
+    """Segmentation -> carving -> filtering -> fitting -> refinement from the silhouettes for
+    one frame; never raises on bad data."""
     timer = _Timer()
     if frame.status != "ok":
         return _dropped(frame, frame.reason)
