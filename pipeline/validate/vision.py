@@ -514,7 +514,9 @@ _NOISE_WHY = (
     "carved cloud's fit is itself ~0.2 mm off the truth (its 0.5 mm voxels alias along the body "
     "in a slowly varying pattern), and even the 10 % noise dithers that pattern, so the joints "
     "move by about the fit's own error; the chain's joints come from the silhouettes, which "
-    "the cloud's noise does not reach (A2_noise_joint_shift_chain_mm_*)"
+    "the cloud's noise does not reach (A2_noise_joint_shift_chain_mm_*). On CAD-like clouds, "
+    "the thesis' own setup, the same fitter shifts the joints by 0.026 / 0.051 / 0.065 mm "
+    "(tests/test_fitting.py)"
 )
 WHY = {
     "A1_radius_global_err_pct": "the joints' circle; the refined centreline's own circle is "
