@@ -259,3 +259,28 @@ def test_capture_range(rig):
     C = res.centerline_world
     sc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     assert _distance(pts, C[sc <= sc[-1] - cat.magnet_length_m - 2e-3]).mean() < 10e-6
+
+
+def test_a_body_that_continues_into_a_sheath_keeps_its_base(rig):
+    """Where the silhouette goes on past the base (a sheath segmented with the catheter), there
+    is no end face: the base stays where the start put it along the body (0.2 mm in), and
+    across the body it is still measured."""
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    # the same body rendered 5 mm longer at the base: a straight stretch along -x before it
+    ext = np.linspace(-5e-3, 0.0, 51)[:-1]
+    s_long = np.concatenate([ext, s]) - ext[0]
+    pts_long = np.vstack([np.outer(ext, [1.0, 0.0, 0.0]), pts])
+    from dataclasses import replace
+
+    long_cat = replace(cat, length_m=cat.length_m + 5e-3)
+    masks = Renderer(rig, long_cat).masks(pts_long, s_m=s_long)
+    start = _carved_like(pts, s, np.random.default_rng(1), 0.1e-3)
+    u0 = (start[4] - start[0]) / np.linalg.norm(start[4] - start[0])
+    start[0] += 0.2e-3 * u0
+    C = refine_centreline(start, masks, rig.cameras, cat).centerline_world
+    along = (C[0] - pts[0]) @ np.array([1.0, 0.0, 0.0])
+    across = np.linalg.norm((C[0] - pts[0]) - along * np.array([1.0, 0.0, 0.0]))
+    print(f"sheath: base {1e6 * along:.1f} um along, {1e6 * across:.1f} um across")
+    assert abs(along - 0.2e-3) < 30e-6
+    assert across < 30e-6
