@@ -171,9 +171,9 @@ def sequence_and_finish(
     """Task: the stateful stages in frame order, then the run folder; returns a report dict.
 
     ``run.mcap`` gets what ``run_recording`` logs in its second pass (run start, fits,
-    estimator shapes, tips, truth, timings) plus the filtered clouds; the vision stages ran on
-    other workers without a logger, so the batch's MCAP has no images, masks or raw carved
-    clouds.
+    estimator shapes, tips, truth, timings) plus the filtered clouds, and the images and masks
+    of every ``image_every``-th frame (read and segmented again here: the vision stages ran on
+    other workers without a logger). It has no raw carved clouds.
     """
     from pipeline import run
     from pipeline.recording import open_recording
@@ -192,7 +192,16 @@ def sequence_and_finish(
         info: dict = {}
         results = run.estimate_sequence(recording_path, vision, config, logger=logger, info=info)
         t1 = time.perf_counter()
+        # images for the MCAP preview: frames are looked up by number in image recordings
+        stages = run.make_stages(rec, config, logger) if getattr(rec, "rig", None) else None
+        position = {int(n): i for i, n in enumerate(getattr(rec, "frame_numbers", []))}
         for v, r in zip(vision, results, strict=True):
+            if (
+                stages is not None
+                and int(v.index) in position
+                and logger.wants_image(v.t_ns, v.index)
+            ):
+                run.log_frame_images(rec.frame(position[int(v.index)]), stages)
             run.log_estimates(logger, v, r, cloud=True)
         summary = run.finish_run(
             recording_path, run_dir, config, vision, results, logger=logger, info=info

@@ -163,6 +163,21 @@ def _step_segment(frame: Frame, st: Stages, timer: _Timer):
     return sil
 
 
+def log_frame_images(frame: Frame, st: Stages) -> None:
+    """Segment a frame again and log its images and masks, as :func:`_step_segment` does, for
+    a pass that did not log them: batch runs, whose vision stages ran on workers without a
+    logger. Only frames the logger wants images of (every ``image_every``-th); a frame that
+    cannot be read or segmented is skipped (the run already recorded why)."""
+    if frame.status != "ok" or not frame.images:
+        return
+    if not st.logger.wants_image(frame.t_ns, frame.index):
+        return
+    try:
+        _step_segment(frame, st, _Timer())
+    except ValueError:
+        pass
+
+
 def _step_carve(frame: Frame, sil, st: Stages, timer: _Timer) -> Cloud:
     c = st.config.carving
     cameras = [st.rec.rig.cameras[name] for name in st.rec.cameras]

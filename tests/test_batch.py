@@ -107,6 +107,18 @@ def _assert_same_results(a: Path, b: Path) -> None:
                 assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-9, abs=1e-12), (k, x, y)
 
 
+def _image_counts(path: Path) -> dict:
+    from pipeline.logger.reader import read_summary
+
+    s = read_summary(path)
+    counts = s.statistics.channel_message_counts
+    return {
+        ch.topic: counts.get(cid, 0)
+        for cid, ch in s.channels.items()
+        if ch.topic.endswith(("/image", "/mask"))
+    }
+
+
 def test_batch_equals_sequential_run(batch_run, tmp_path):
     out, recs, outcomes = batch_run
     assert [o.status for o in outcomes] == [STATUS_OK] * 3, [(o.name, o.reason) for o in outcomes]
@@ -127,6 +139,11 @@ def test_batch_equals_sequential_run(batch_run, tmp_path):
             )
         assert (Path(o.run_dir) / "run.mcap").stat().st_size > 0
         assert run_is_complete(o.run_dir, rec, Config())
+        # the batch MCAP has the image previews the sequential run has
+        images = _image_counts(Path(o.run_dir) / "run.mcap")
+        assert images == _image_counts(seq / "run.mcap")
+        if o.name != "tracker":  # the BigMag tracker CSV has clouds, no images
+            assert images and all(n > 0 for n in images.values()), images
         # the batch table carries the run's frames and error statistics
         row = table[o.name]
         assert int(row["frames"]) == summary["frames"] == o.frames
