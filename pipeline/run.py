@@ -229,7 +229,7 @@ def refine_fit(
     not refined); never raises on what the silhouettes do not support."""
     timer = timer or _Timer()
     tip = cl = None
-    reasons = []
+    tip_error = cl_error = None
     cat = rec.catheter
     has_magnet = cat.magnet_length_m > 0 and cat.magnet_radius_m > 0
     if fitting.refine_tip and has_magnet:
@@ -237,34 +237,36 @@ def refine_fit(
             with timer("tip"):
                 tip = refine_tip(fit, masks, cameras, cat)
         except ValueError as e:
-            reasons.append(f"tip not refined: {e}")
+            tip_error = f"tip not refined: {e}"
+    refined = fit
     if fitting.refine_centreline and fit.centerline_world is not None:
         try:
             with timer("centreline"):
-                if tip is None and fitting.refine_tip and has_magnet:
+                if tip_error is not None:
                     # the carved fit's magnet can start the outline fit too far off (its axis
                     # is the body's end tangent, which the phantom bends), and another part of
                     # the body may cross the magnet's outline: refine the body first, restart
                     # the magnet from its end, off the body's image, then join the two
                     cl = refine_centreline(fit.centerline_world, masks, cameras, cat)
-                    tip = _tip_off_the_body(fit, masks, cameras, cat, cl, reasons)
+                    try:
+                        tip, tip_error = _tip_off_the_body(masks, cameras, cat, cl), None
+                    except ValueError as e:
+                        tip_error += f"; nor off the body: {e}"
                 start = fit.centerline_world if cl is None else cl.centerline_world
                 magnet = None if tip is None else (tip.tip_world, tip.direction_world)
                 cl = refine_centreline(start, masks, cameras, cat, magnet=magnet)
-                fit = linkfit_from_centreline(cl.centerline_world, fitting, rec.T_world_base)
-                return fit, tip, cl, reasons
+                refined = linkfit_from_centreline(cl.centerline_world, fitting, rec.T_world_base)
         except ValueError as e:
-            reasons.append(f"centreline not refined: {e}")
-    if tip is not None:
-        fit = with_tip(fit, tip.tip_world, rec.T_world_base)
-    return fit, tip, cl, reasons
+            cl, cl_error = None, f"centreline not refined: {e}"
+    if cl is None and tip is not None:
+        refined = with_tip(fit, tip.tip_world, rec.T_world_base)
+    return refined, tip, cl, [r for r in (tip_error, cl_error) if r is not None]
 
 
-def _tip_off_the_body(fit, masks, cameras, cat, cl: CentrelineRefinement, reasons: list[str]):
+def _tip_off_the_body(masks, cameras, cat, cl: CentrelineRefinement) -> TipRefinement:
     """The magnet's pose fitted from the refined body's end (the magnet continues its
     tangent), without the outline points on the body's image (all but its last stretch, which
-    joins the magnet and is handled by pipeline/tip.py); on success the earlier "tip not
-    refined" reason is withdrawn."""
+    joins the magnet and is handled by pipeline/tip.py). Raises ValueError as refine_tip."""
     C = cl.centerline_world
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     body = C[s <= s[-1] - cat.magnet_length_m - 2.0 * cat.magnet_radius_m]
@@ -277,15 +279,9 @@ def _tip_off_the_body(fit, masks, cameras, cat, cl: CentrelineRefinement, reason
     # the misfit that marks a pose stuck on the wrong outline (0.6 px for clean masks) scales
     # with the outline's own scatter, which the body's band measures
     edge = max((v for v in cl.edge_noise_px.values() if np.isfinite(v)), default=0.3)
-    try:
-        tip = refine_tip(
-            start, masks, cameras, cat, occluders_world=body, max_rms_px=max(0.6, 2.0 * edge)
-        )
-    except ValueError as e:
-        reasons.append(f"tip not refined off the body either: {e}")
-        return None
-    reasons[:] = [r for r in reasons if not r.startswith("tip not refined:")]
-    return tip
+    return refine_tip(
+        start, masks, cameras, cat, occluders_world=body, max_rms_px=max(0.6, 2.0 * edge)
+    )
 
 
 def vision_step(frame: Frame, st: Stages) -> VisionOutput:
