@@ -214,24 +214,37 @@ def delay_s(compliance: ComplianceModel, rec) -> float:
     return float(compliance.delay_frames) / rate
 
 
-def vision_noise_rad(rec, vision, fits, model: Prbm, delay: int) -> float:
-    """The vision angles' noise (rad), from the data: the frame-to-frame scatter of their
-    residual against the identified model (the model error varies slowly, the noise does not;
-    differencing removes the first, and /sqrt(2) undoes the doubling of the second)."""
+def _against_model(rec, vision, fits, model: Prbm, delay: int):
+    """The vision chain's angles (F, n, 2) and the identified model's angles and tips on the
+    delayed fields: what the data-driven noises compare."""
     theta = vision_chain_angles(fits, rec.catheter, model.n_links, rec.T_world_base)
     B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
     Bd = np.concatenate([np.repeat(B[:1], delay, axis=0), B[: len(B) - delay]]) if delay else B
-    pred, _, _ = model.solve_sequence(Bd, gravity_of(rec), rec.T_world_base)
-    r = np.diff(theta - pred, axis=0)
-    if not np.isfinite(r).any():
-        return 0.01
-    return max(float(np.nanstd(r) / np.sqrt(2.0)), 1e-4)
+    pred_theta, pred_tip, _ = model.solve_sequence(Bd, gravity_of(rec), rec.T_world_base)
+    return theta, pred_theta, pred_tip
 
 
-def tip_noise_m(rec, vision, fits, model: Prbm, delay: int) -> tuple[float, float]:
+def _white_scatter(residual: np.ndarray) -> float:
+    """The frame-to-frame scatter of a residual (nan if none): the model error varies slowly,
+    the noise does not; differencing removes the first, /sqrt(2) undoes the doubling of the
+    second."""
+    r = np.diff(residual, axis=0)
+    return float(np.nanstd(r) / np.sqrt(2.0)) if np.isfinite(r).any() else float("nan")
+
+
+def vision_noise_rad(rec, vision, fits, model: Prbm, delay: int, against=None) -> float:
+    """The vision angles' noise (rad), from the data: :func:`_white_scatter` of their residual
+    against the identified model (floor 1e-4 rad; 0.01 without vision). ``against``: the
+    :func:`_against_model` of these arguments, if already computed."""
+    theta, pred_theta, _ = against or _against_model(rec, vision, fits, model, delay)
+    noise = _white_scatter(theta - pred_theta)
+    return 0.01 if not np.isfinite(noise) else max(noise, 1e-4)
+
+
+def tip_noise_m(rec, vision, fits, model: Prbm, delay: int, against=None) -> tuple[float, float]:
     """The EKF's two tip-related noises (m), from the data.
 
-    * the refined tip's noise per axis: the frame-to-frame scatter of its residual against the
+    * the refined tip's noise per axis: :func:`_white_scatter` of its residual against the
       identified model's tip, as :func:`vision_noise_rad` does for the angles (floor 2 um);
     * the chain's kinematic mismatch: the RMS per axis of the model's tip at the vision angles
       minus the refined tip. The observers' chain has links of L/n while the body bends
@@ -251,17 +264,14 @@ def tip_noise_m(rec, vision, fits, model: Prbm, delay: int) -> tuple[float, floa
     )
     if not np.isfinite(tips).any():
         return float("nan"), float("nan")
-    T = rec.T_world_base
-    B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
-    Bd = np.concatenate([np.repeat(B[:1], delay, axis=0), B[: len(B) - delay]]) if delay else B
-    _, pred_tip, _ = model.solve_sequence(Bd, gravity_of(rec), T)
-    r = np.diff(tips - pred_tip, axis=0)
-    noise = max(float(np.nanstd(r) / np.sqrt(2.0)), 2e-6) if np.isfinite(r).any() else 1e-4
-    theta = vision_chain_angles(fits, rec.catheter, model.n_links, T)
-    mismatch = []
-    for th, tip in zip(theta, tips, strict=True):
-        if np.all(np.isfinite(th)) and np.all(np.isfinite(tip)):
-            mismatch.append(model.tip_pose(th, T)[:3, 3] - tip)
+    theta, _, pred_tip = against or _against_model(rec, vision, fits, model, delay)
+    noise = _white_scatter(tips - pred_tip)
+    noise = 1e-4 if not np.isfinite(noise) else max(noise, 2e-6)
+    mismatch = [
+        model.tip_pose(th, rec.T_world_base)[:3, 3] - tip
+        for th, tip in zip(theta, tips, strict=True)
+        if np.all(np.isfinite(th)) and np.all(np.isfinite(tip))
+    ]
     kin = float(np.sqrt(np.mean(np.square(mismatch)))) if mismatch else 0.0
     return noise, kin
 
@@ -330,9 +340,10 @@ def build_estimators(
         sigma = o.ekf_measurement_std_rad
         tip_std = o.ekf_tip_std_m
         if sigma is None or tip_std is None:
-            noise_tip, kin_m = tip_noise_m(rec, vision, fits, model, delay_frames)
+            against = _against_model(rec, vision, fits, model, delay_frames)
+            noise_tip, kin_m = tip_noise_m(rec, vision, fits, model, delay_frames, against)
             if sigma is None:
-                sigma = vision_noise_rad(rec, vision, fits, model, delay_frames)
+                sigma = vision_noise_rad(rec, vision, fits, model, delay_frames, against)
                 if np.isfinite(kin_m):
                     # the chain's mismatch, as angle noise: the chain's tip moves ~0.6 L per
                     # radian of all its joints, so 3 kin / L covers the mismatch at the tip
