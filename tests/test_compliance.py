@@ -1,12 +1,14 @@
 """Compliance identification (thesis eq. 2.35, 2.36) on synthetic PRBM sequences with known
 stiffness: exact without noise, bootstrap intervals covering the truth with noise, the delay."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from pipeline.compliance import ComplianceModel, estimate_delay, identify
 from pipeline.prbm import Prbm, Stiffness
-from pipeline.types import Catheter
+from pipeline.simulate.catheter import bigmag_catheter
 
 T_WB = np.eye(4)
 T_WB[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -15,16 +17,8 @@ N = 3
 
 
 def _catheter():
-    return Catheter(
-        length_m=0.05,
-        body_radius_m=0.001,
-        magnet_length_m=0.006,
-        magnet_radius_m=0.003,
-        dipole_Am2=0.158,
-        body_mass_per_m_kg=0.0038,
-        magnet_mass_kg=0.00115,
-        EI_Nm2=1e-4,
-    )
+    """The BigMag catheter of the simulator, with a uniform EI."""
+    return replace(bigmag_catheter(), EI_Nm2=1e-4)
 
 
 def _helix_fields(F, seed=0):

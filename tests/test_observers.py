@@ -1,5 +1,7 @@
 """Observers on simulated PRBM sequences: the thesis' Luenberger observer and the EKF."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ from pipeline.observers import (
     _RatePredictor,
 )
 from pipeline.prbm import Prbm
-from pipeline.types import Catheter
+from pipeline.simulate.catheter import bigmag_catheter
 
 T_WB = np.eye(4)
 T_WB[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -20,16 +22,8 @@ TRUE_K = np.array([[0.0052, 0.0047], [0.0031, 0.0035], [0.0026, 0.0024]])
 
 
 def _catheter():
-    return Catheter(
-        length_m=0.05,
-        body_radius_m=0.001,
-        magnet_length_m=0.006,
-        magnet_radius_m=0.003,
-        dipole_Am2=0.158,
-        body_mass_per_m_kg=0.0038,
-        magnet_mass_kg=0.00115,
-        EI_Nm2=1e-4,
-    )
+    """The BigMag catheter of the simulator, with a uniform EI."""
+    return replace(bigmag_catheter(), EI_Nm2=1e-4)
 
 
 def _fields(F):
