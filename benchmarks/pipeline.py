@@ -85,22 +85,26 @@ def main() -> None:
                 cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         t_decode.append(time.perf_counter() - t0)
 
+    def chain(fr):
+        """The vision chain on one frame: its outputs and the clock after each stage."""
+        t = [time.perf_counter()]
+        sil = segment(fr.images, bg.for_frame(fr), cfg.segmentation)
+        t.append(time.perf_counter())
+        masks = [sil.masks[n] for n in rec.cameras]
+        cloud = carve(masks, cams, grid, rule=c.rule, outside=c.outside, threads=1)
+        t.append(time.perf_counter())
+        filt = filter_cloud(cloud, cfg.filtering, rec.T_world_base, rec.catheter)
+        t.append(time.perf_counter())
+        fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
+        t.append(time.perf_counter())
+        # the silhouette refinement (tip, then centreline), as the run loop follows it
+        refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
+        t.append(time.perf_counter())
+        return cloud, filt, fit, t
+
     # warm-up, untimed: the numba kernels compile (or load from their cache) on first call
     for fr in frames[:2]:
-        sil = segment(fr.images, bg.for_frame(fr), cfg.segmentation)
-        cloud = carve(
-            [sil.masks[n] for n in rec.cameras],
-            cams,
-            grid,
-            rule=c.rule,
-            outside=c.outside,
-            threads=1,
-        )
-        filt = filter_cloud(
-            cloud, cfg.filtering, T_world_base=rec.T_world_base, catheter=rec.catheter
-        )
-        fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
-        refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
+        chain(fr)
 
     T = {
         k: []
@@ -110,27 +114,7 @@ def main() -> None:
     n_points = []
     for _ in range(args.repeat):
         for fr in frames:
-            t0 = time.perf_counter()
-            sil = segment(fr.images, bg.for_frame(fr), cfg.segmentation)
-            t1 = time.perf_counter()
-            cloud = carve(
-                [sil.masks[n] for n in rec.cameras],
-                cams,
-                grid,
-                rule=c.rule,
-                outside=c.outside,
-                threads=1,
-            )
-            t2 = time.perf_counter()
-            filt = filter_cloud(
-                cloud, cfg.filtering, T_world_base=rec.T_world_base, catheter=rec.catheter
-            )
-            t3 = time.perf_counter()
-            fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
-            t4 = time.perf_counter()
-            # the silhouette refinement (tip, then centreline), as the run loop follows it
-            refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
-            t5 = time.perf_counter()
+            cloud, filt, fit, (t0, t1, t2, t3, t4, t5) = chain(fr)
             for k, a, b in (
                 ("segmentation", t0, t1),
                 ("carving", t1, t2),
