@@ -59,7 +59,10 @@ def test_run_folder_holds_results_summary_config_and_mcap(recording, tmp_path):
     assert counts.get("/fit/centreline_refined") == n
     refined = summary["refined"]
     assert refined["frames_ok"] == refined["tip"] == refined["centreline"] == n
-    assert 0 < refined["centreline_rms_px_median"] < 1.0  # the refusal bound
+    # segmented masks of a synthetic helix: the midlines fit to ~0.03 px, crack points to the
+    # magnet's outline to ~0.3 px (the refusal bounds are 1 px and 0.6 px)
+    assert 0 < refined["centreline_rms_px_median"] < 0.2
+    assert 0 < refined["tip_rms_px_median"] < 0.45
 
 
 def test_vision_tip_matches_truth(recording, tmp_path):
