@@ -2,15 +2,17 @@
 
 One section per stage. Units are SI and named in the field names (``voxel_m``, ``*_m``).
 The effective config is written into every run folder (config.toml) and the MCAP metadata.
+TOML has no null: a key that is None (unset, e.g. no crop) is written ``key = "none"`` and read
+back as None (a file literally named ``none`` is ``"./none"``).
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -18,8 +20,31 @@ else:  # Python 3.10: the same parser from PyPI
     import tomli as tomllib
 
 
+# TOML has no null: an unset key (None) is written as this string, so that it reloads as None
+# and not as the key's default (a dropped ``workspace_lo_m = None`` came back as the default
+# crop, and the run's fingerprint, a hash of this text, did not see it).
+TOML_NONE = "none"
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _none_from_toml(cls, data):
+        """``key = "none"`` is None for the keys that may be None (the others refuse it)."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for key, value in data.items():
+            field = cls.model_fields.get(key)
+            if value == TOML_NONE and field is not None and _allows_none(field.annotation):
+                out[key] = None
+        return out
+
+
+def _allows_none(annotation) -> bool:
+    return type(None) in get_args(annotation)
 
 
 class SegmentationConfig(_Section):
@@ -384,13 +409,14 @@ def _toml_value(v) -> str:
 
 
 def dumps_toml(data: dict, prefix: str = "") -> str:
-    """A small TOML writer for nested mappings of scalars and lists (None values are skipped)."""
+    """A small TOML writer for nested mappings of scalars and lists; None is written as
+    :data:`TOML_NONE`, which the config sections read back as None."""
     lines, tables = [], []
     for k, v in data.items():
         if isinstance(v, dict):
             tables.append((k, v))
-        elif v is not None:
-            lines.append(f"{k} = {_toml_value(v)}")
+        else:
+            lines.append(f"{k} = {_toml_value(TOML_NONE if v is None else v)}")
     out = "\n".join(lines)
     for k, v in tables:
         name = f"{prefix}{k}"
