@@ -50,6 +50,9 @@ if TYPE_CHECKING:
     from calibration import Camera
 
 Rule = Literal["footprint", "center"]
+# The rule of a run ([carving] rule in pipeline/config.py takes its default from here): the
+# centre rule's hull is tighter; ``footprint`` is the conservative superset (module docstring).
+DEFAULT_RULE: Rule = "center"
 Outside = Literal["carve", "keep"]
 
 MAX_VOXELS = 2**32
@@ -227,7 +230,7 @@ def carve_with_stats(
     cameras: Sequence[Camera],
     grid: Grid,
     *,
-    rule: Rule = "footprint",
+    rule: Rule = DEFAULT_RULE,
     outside: Outside | Sequence[Outside] = "carve",
     threads: int | None = None,
     coarse: bool = True,
@@ -269,7 +272,7 @@ def carve(
     cameras: Sequence[Camera],
     grid: Grid,
     *,
-    rule: Rule = "footprint",
+    rule: Rule = DEFAULT_RULE,
     outside: Outside | Sequence[Outside] = "carve",
     threads: int | None = None,
 ) -> Cloud:
@@ -277,7 +280,8 @@ def carve(
 
     ``masks``: one (H, W) bool or uint8 array per camera, same order as ``cameras``
     (``calibration.Camera``), nonzero = object, (H, W) equal to the camera's image size.
-    ``rule``: ``"footprint"`` (conservative) or ``"center"``, see the module docstring.
+    ``rule``: ``"center"`` (:data:`DEFAULT_RULE`) or ``"footprint"`` (conservative), see the
+    module docstring.
     ``outside``: ``"carve"`` or ``"keep"`` voxels that project outside an image, or one of
     them per camera. ``threads``: worker threads, ``None`` = all cores.
 
@@ -379,7 +383,7 @@ def carve_numpy(
     cameras: Sequence[Camera],
     grid: Grid,
     *,
-    rule: Rule = "footprint",
+    rule: Rule = DEFAULT_RULE,
     outside: Outside | Sequence[Outside] = "carve",
     max_points: int = 1_000_000,
 ) -> Cloud:

@@ -14,6 +14,8 @@ from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from pipeline.carving import DEFAULT_RULE, Rule
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # Python 3.10: the same parser from PyPI
@@ -100,7 +102,9 @@ class CarvingConfig(_Section):
     lo_m: tuple[float, float, float] = (-0.015, -0.04, -0.04)
     hi_m: tuple[float, float, float] = (0.06, 0.04, 0.04)
     voxel_m: float = Field(0.0005, gt=0)
-    rule: Literal["center", "footprint"] = "center"
+    rule: Rule = Field(
+        DEFAULT_RULE, description="keep a voxel whose centre (or padded footprint) is in every mask"
+    )
     outside: Literal["carve", "keep"] = "carve"
     threads: int = Field(0, ge=0, description="0 = all cores")
 

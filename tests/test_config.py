@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from pipeline.config import Config, tomllib
+from pipeline.config import CarvingConfig, Config, tomllib
 
 
 def test_defaults_dump_and_load_back(tmp_path):
@@ -116,3 +116,15 @@ def test_none_is_refused_for_a_key_that_cannot_be_none(tmp_path):
     (tmp_path / "c.toml").write_text('[carving]\nvoxel_m = "none"\n')
     with pytest.raises(ValueError, match=r"\[carving\] voxel_m"):
         Config.load(tmp_path / "c.toml")
+
+
+def test_one_default_carving_rule():
+    """carve(), carve_with_stats() and carve_numpy() default to the rule that runs use (the
+    config's): it was "footprint" in the functions and "center" in the config."""
+    import inspect
+
+    from pipeline import carving
+
+    for fn in (carving.carve, carving.carve_with_stats, carving.carve_numpy):
+        assert inspect.signature(fn).parameters["rule"].default == CarvingConfig().rule, fn
+    assert CarvingConfig().rule == carving.DEFAULT_RULE

@@ -163,7 +163,7 @@ def test_real_carving_of_the_rig_views(kappa_per_m, body_kept_min, magnet_kept_m
     cams = [rig.cameras[n] for n in sorted(rig.cameras)]
     scene = synthetic_catheter_scene(cams, kappa_per_m=kappa_per_m, tau_per_m=5.0)
     grid = Grid(np.array([-0.015, -0.04, -0.04]), np.array([0.06, 0.04, 0.04]), 5e-4)
-    carved = carve(scene.masks, cams, grid)
+    carved = carve(scene.masks, cams, grid, rule="footprint")  # the phantom bounds: footprint hull
     cat = catheter_like(scene)
     C, P = scene.centerline_world, carved.points_world
     args = (C, cat.body_radius_m, cat.magnet_radius_m, cat.magnet_length_m, 0.87 * 5e-4)
