@@ -138,9 +138,17 @@ class FilteringConfig(_Section):
     tube_trim: bool = Field(
         True, description="remove phantom volume outside the tube around a centreline"
     )
-    body_radius_m: float = Field(0.001, gt=0, description="used when no Catheter is passed")
-    magnet_radius_m: float = Field(0.003, gt=0)
-    magnet_length_m: float = Field(0.005, ge=0)
+    # A run always knows the recording's catheter, whose dimensions win: these serve only
+    # filter_cloud(catheter=None) (a bare cloud, e.g. in a benchmark).
+    fallback_body_radius_m: float = Field(
+        0.001, gt=0, description="tube trimming with no catheter known (else the catheter's)"
+    )
+    fallback_magnet_radius_m: float = Field(
+        0.003, gt=0, description="tube trimming with no catheter known (else the catheter's)"
+    )
+    fallback_magnet_length_m: float = Field(
+        0.005, ge=0, description="tube trimming with no catheter known (else the catheter's)"
+    )
     trim_margin_voxels: float = Field(
         0.87, ge=0, description="extra radius in voxels (half a voxel diagonal)"
     )

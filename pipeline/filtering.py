@@ -440,9 +440,10 @@ def filter_cloud(
             label = np.bincount(labels[valid]).argmax()
         idx = idx[labels == label]
     if cfg.tube_trim and idx.size >= 8:
-        r_body = catheter.body_radius_m if catheter is not None else cfg.body_radius_m
-        r_mag = catheter.magnet_radius_m if catheter is not None else cfg.magnet_radius_m
-        l_mag = catheter.magnet_length_m if catheter is not None else cfg.magnet_length_m
+        known = catheter is not None  # the config's dimensions are only a fallback
+        r_body = catheter.body_radius_m if known else cfg.fallback_body_radius_m
+        r_mag = catheter.magnet_radius_m if known else cfg.fallback_magnet_radius_m
+        l_mag = catheter.magnet_length_m if known else cfg.fallback_magnet_length_m
         Pk = P[idx]
         start = Pk[np.argmin(np.linalg.norm(Pk - base, axis=1))]
         if cfg.centreline_method == "track":

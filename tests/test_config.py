@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from pipeline.config import CarvingConfig, Config, tomllib
+from pipeline.config import CarvingConfig, Config, FilteringConfig, tomllib
 
 
 def test_defaults_dump_and_load_back(tmp_path):
@@ -128,3 +128,16 @@ def test_one_default_carving_rule():
     for fn in (carving.carve, carving.carve_with_stats, carving.carve_numpy):
         assert inspect.signature(fn).parameters["rule"].default == CarvingConfig().rule, fn
     assert CarvingConfig().rule == carving.DEFAULT_RULE
+
+
+def test_catheter_dimensions_in_filtering_are_named_as_fallbacks(tmp_path):
+    """[filtering]'s catheter dimensions serve only when no catheter is known (a run always
+    has the recording's, which wins): their names say so, and an old config that sets
+    `body_radius_m` is told the new name rather than having it silently overridden."""
+    fields = FilteringConfig.model_fields
+    for key in ("body_radius_m", "magnet_radius_m", "magnet_length_m"):
+        assert key not in fields
+        assert "no catheter" in fields[f"fallback_{key}"].description
+    (tmp_path / "c.toml").write_text("[filtering]\nbody_radius_m = 0.002\n")
+    with pytest.raises(ValueError, match="fallback_body_radius_m"):
+        Config.load(tmp_path / "c.toml")
