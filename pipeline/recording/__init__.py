@@ -1,11 +1,19 @@
-"""Recordings: one small reader Protocol and an explicit registry of formats.
+"""Recordings: one small reader Protocol and a fixed registry of formats.
 
-``open_recording(path)`` asks each registered format, in registration order, whether it can
-read ``path`` and opens it with the first that can. Formats register themselves in
-:mod:`pipeline.recording.registry`; there is no ``hasattr`` probing.
+``open_recording(path)`` asks each format of :data:`FORMATS`, in order, whether it can read
+``path`` and opens it with the first that can; there is no ``hasattr`` probing.
 """
 
-from pipeline.recording.base import RecordingReader
-from pipeline.recording.registry import FORMATS, RecordingFormat, open_recording, register_format
+from pipeline.recording.base import RecordingFormat, RecordingReader
+from pipeline.recording.folder_writer import RecordingWriter, write_recording
+from pipeline.recording.registry import FORMATS, get_format, open_recording
 
-__all__ = ["FORMATS", "RecordingFormat", "RecordingReader", "open_recording", "register_format"]
+__all__ = [
+    "FORMATS",
+    "RecordingFormat",
+    "RecordingReader",
+    "RecordingWriter",
+    "get_format",
+    "open_recording",
+    "write_recording",
+]

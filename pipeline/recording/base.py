@@ -1,8 +1,10 @@
-"""The reader Protocol every recording format implements."""
+"""What every recording format provides: the reader Protocol and the format's registry entry."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -26,3 +28,16 @@ class RecordingReader(Protocol):
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame]: ...
+
+
+@dataclass(frozen=True)
+class RecordingFormat:
+    """One format as :mod:`pipeline.recording.registry` lists it."""
+
+    name: str
+    can_open: Callable[[Path], bool]
+    open: Callable[..., RecordingReader]
+    description: str = ""
+    # Why ``path`` is not of this format although it looks like it (e.g. a run's MCAP given as
+    # a recording): a sharper error than "no format can read it". None: no opinion.
+    why_not: Callable[[Path], str | None] | None = None

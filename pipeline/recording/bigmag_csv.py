@@ -51,13 +51,13 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from pipeline.recording.registry import RecordingFormat
+from pipeline.recording.base import RecordingFormat
+from pipeline.recording.catheter_yaml import catheter_from_dict, catheter_to_dict
 from pipeline.types import Catheter, Frame, FrameTruth
 
 SIDECAR_FORMAT = "cathtrack-bigmag-csv/1"
@@ -134,44 +134,6 @@ def sidecar_path(csv_path: str | os.PathLike) -> Path:
     """``<stem>.bigmag.yaml`` next to the CSV."""
     p = Path(csv_path)
     return p.with_name(p.stem + ".bigmag.yaml")
-
-
-def _catheter_to_dict(c: Catheter) -> dict:
-    d = asdict(c)
-    if callable(c.EI_Nm2):
-        # A stiffness law cannot go into YAML: tabulate it densely along the length.
-        s = np.linspace(0.0, c.length_m, 101)
-        d["EI_Nm2"] = {"s_m": s.tolist(), "EI_Nm2": c.EI_at(s).tolist()}
-    else:
-        d["EI_Nm2"] = float(c.EI_Nm2)
-    return {k: (float(v) if isinstance(v, (int, float, np.floating)) else v) for k, v in d.items()}
-
-
-class _TabulatedEI:
-    """EI(s) by linear interpolation of a table (picklable, unlike a lambda)."""
-
-    def __init__(self, s_m, EI_Nm2) -> None:
-        self.s_m = np.asarray(s_m, dtype=np.float64)
-        self.EI_Nm2 = np.asarray(EI_Nm2, dtype=np.float64)
-
-    def __call__(self, s: np.ndarray) -> np.ndarray:
-        return np.interp(s, self.s_m, self.EI_Nm2)
-
-
-def _catheter_from_dict(d: dict, source: str) -> Catheter:
-    if not isinstance(d, dict):
-        raise ValueError(f"{source}: 'catheter' must be a mapping")
-    d = dict(d)
-    ei = d.get("EI_Nm2")
-    if isinstance(ei, dict):
-        try:
-            d["EI_Nm2"] = _TabulatedEI(ei["s_m"], ei["EI_Nm2"])
-        except KeyError as e:
-            raise ValueError(f"{source}: catheter EI table lacks {e.args[0]!r}") from None
-    try:
-        return Catheter(**d)
-    except TypeError as e:
-        raise ValueError(f"{source}: bad catheter entry: {e}") from None
 
 
 def _load_sidecar(csv_path: Path) -> dict:
@@ -345,7 +307,7 @@ class BigMagCsvRecording:
             side.get("T_world_base", default_T_world_base()), "T_world_base", src
         )
         self.catheter = (
-            _catheter_from_dict(side["catheter"], src) if "catheter" in side else THESIS_CATHETER
+            catheter_from_dict(side["catheter"], src) if "catheter" in side else THESIS_CATHETER
         )
         self.time_column = side.get("time_column")
         if self.time_column is not None and (
@@ -724,7 +686,7 @@ def write_bigmag_csv(
             "field_unit": field_unit,
             "H_global": H.tolist(),
             "T_world_base": T_world_base.tolist(),
-            "catheter": _catheter_to_dict(catheter),
+            "catheter": catheter_to_dict(catheter),
             "voxel_m": float(voxel_m),
             "truth": truth_name,
             "source": {"exported_from": str(getattr(recording, "name", "")), "writer": "cathtrack"},

@@ -37,8 +37,9 @@ import numpy as np
 import yaml
 
 from calibration import Rig
-from pipeline.recording.folder import GRADIENT_FORCE_COLUMNS, catheter_from_dict, catheter_to_dict
-from pipeline.recording.registry import RecordingFormat
+from pipeline.recording.base import RecordingFormat
+from pipeline.recording.catheter_yaml import catheter_from_dict, catheter_to_dict
+from pipeline.recording.folder_layout import GRADIENT_FORCE_COLUMNS
 from pipeline.types import Frame, FrameTruth
 
 MCAP_FORMAT = "cathtrack-recording-mcap/1"

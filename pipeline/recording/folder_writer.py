@@ -1,0 +1,355 @@
+"""The recording folder's writer (layout in :mod:`pipeline.recording.folder_layout`)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from calibration import Rig
+from pipeline.io import atomic_write_text, default_mode
+from pipeline.recording.catheter_yaml import catheter_to_dict
+from pipeline.recording.folder_layout import (
+    BACKGROUND_PATTERN,
+    BASE_COLUMNS,
+    DEFAULT_T_WORLD_BASE,
+    FORMAT_STRING,
+    IMAGE_PATTERN,
+    MASK_PATTERN,
+    TRUTH_FILE,
+    check_pose,
+)
+from pipeline.types import Catheter, Frame, FrameTruth
+
+
+def png_params(compression: int = 6) -> list[int]:
+    """PNG parameters for camera images. On sensor noise LZ matching finds nothing, so
+    Huffman-only deflate with the fixed "average" row filter is both the smallest (measured on
+    our 1936x1216 renders: 473 kB against 700 kB for OpenCV's default and 491 kB for libpng's
+    adaptive filters) and the fastest (18 ms against 39 and 31 ms)."""
+    return [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        int(compression),
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+        cv2.IMWRITE_PNG_FILTER,
+        cv2.IMWRITE_PNG_FILTER_AVG,
+    ]
+
+
+def write_png(path: Path, image: np.ndarray, params: Sequence[int] | None = None) -> None:
+    if not cv2.imwrite(str(path), image, list(params) if params is not None else png_params()):
+        raise ValueError(f"could not write image {path}")
+
+
+def write_mask_png(path: Path, mask: np.ndarray) -> None:
+    """A silhouette as a 1-bit PNG (a few kB for a 1936x1216 mask)."""
+    m = np.asarray(mask, dtype=bool).astype(np.uint8) * 255
+    if not cv2.imwrite(str(path), m, [cv2.IMWRITE_PNG_BILEVEL, 1, cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise ValueError(f"could not write mask {path}")
+
+
+class RecordingWriter:
+    """Writes a recording folder atomically: everything goes to a hidden temporary folder
+    beside ``path``; :meth:`close` writes frames.csv, truth.npz and recording.yaml and renames
+    it into place (an existing ``path`` is replaced only with ``overwrite=True``).
+
+    Images may be written by other processes straight into :meth:`image_path` /
+    :meth:`mask_path` (the temporary folder); :meth:`add_frame` records the frame's row.
+
+    Example::
+
+        with RecordingWriter(out, rig=rig, catheter=cat, frame_rate_hz=10) as w:
+            w.add_frame(0, 0, [0, 0, 0.02], images={"top": img_top, "side": img_side})
+    """
+
+    def __init__(
+        self,
+        path,
+        *,
+        rig: Rig,
+        catheter: Catheter,
+        frame_rate_hz: float,
+        T_world_base=None,
+        cameras: Sequence[str] | None = None,
+        name: str | None = None,
+        source: str = "synthetic",
+        rig_mode: str = "inline",
+        gravity_world=None,
+        extra_columns: Sequence[str] = (),
+        meta: Mapping | None = None,
+        overwrite: bool = False,
+        png_compression: int = 6,
+    ):
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(
+                f"{self.path} exists (replace it with --overwrite, or overwrite=True)"
+            )
+        if rig_mode not in ("inline", "copy") and not rig_mode.startswith("path:"):
+            raise ValueError("rig_mode must be 'inline', 'copy' or 'path:<relative path>'")
+        self.rig = rig
+        self.cameras = list(cameras) if cameras is not None else rig.names
+        missing = [c for c in self.cameras if c not in rig.cameras]
+        if missing:
+            raise ValueError(f"rig has no camera(s) {missing}; it has {rig.names}")
+        self.catheter = catheter
+        self.frame_rate_hz = float(frame_rate_hz)
+        self.T_world_base = check_pose(
+            DEFAULT_T_WORLD_BASE if T_world_base is None else T_world_base, "T_world_base"
+        )
+        self.name = name or self.path.name
+        self.source = source
+        self.rig_mode = rig_mode
+        self.gravity_world = None if gravity_world is None else [float(x) for x in gravity_world]
+        self.extra_columns = list(extra_columns)
+        self.meta = dict(meta or {})
+        self.overwrite = overwrite
+        self.png = png_params(png_compression)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent))
+        os.chmod(self.tmp, default_mode(directory=True))  # mkdtemp's 0700 would stay on `path`
+        (self.tmp / "images").mkdir()
+        self._rows: list[tuple[int, int, np.ndarray, dict]] = []
+        self._truth: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._truth_extra: dict[str, np.ndarray] = {}
+        self._s_m: np.ndarray | None = None
+        self._closed = False
+
+    # -- paths inside the temporary folder
+    def image_path(self, frame: int, camera: str) -> Path:
+        return self.tmp / IMAGE_PATTERN.format(frame=int(frame), camera=camera)
+
+    def mask_path(self, frame: int, camera: str) -> Path:
+        p = self.tmp / MASK_PATTERN.format(frame=int(frame), camera=camera)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def _check_image(self, camera: str, image: np.ndarray, what: str) -> None:
+        if camera not in self.cameras:
+            raise ValueError(f"{what}: unknown camera {camera!r}; cameras: {self.cameras}")
+        w, h = self.rig.cameras[camera].image_size
+        if image.shape[:2] != (h, w):
+            raise ValueError(
+                f"{what}: image is {image.shape[1]}x{image.shape[0]}, camera {camera!r} is {w}x{h}"
+            )
+        if image.dtype not in (np.uint8, np.uint16):
+            raise ValueError(f"{what}: images must be uint8 or uint16, got {image.dtype}")
+
+    def write_background(self, camera: str, image: np.ndarray) -> None:
+        self._check_image(camera, image, f"background {camera!r}")
+        write_png(self.tmp / BACKGROUND_PATTERN.format(camera=camera), image, self.png)
+
+    def add_frame(
+        self,
+        frame: int,
+        t_ns: int,
+        field_world_T,
+        *,
+        extra: Mapping[str, float] | None = None,
+        images: Mapping[str, np.ndarray] | None = None,
+        masks: Mapping[str, np.ndarray] | None = None,
+        truth: FrameTruth | None = None,
+    ) -> None:
+        """Record frame ``frame`` (its number) at ``t_ns``; write its images/masks if given."""
+        b = np.asarray(field_world_T, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(b)):
+            raise ValueError(f"frame {frame}: non-finite field {b.tolist()}")
+        if self._rows and int(t_ns) <= self._rows[-1][1]:
+            raise ValueError(f"frame {frame}: timestamp {t_ns} ns does not increase")
+        if self._rows and int(frame) <= self._rows[-1][0]:
+            raise ValueError(f"frame {frame}: frame numbers must increase")
+        for k in extra or {}:
+            if k not in self.extra_columns:
+                self.extra_columns.append(k)
+        for cam, img in (images or {}).items():
+            self._check_image(cam, img, f"frame {frame}")
+            write_png(self.image_path(frame, cam), img, self.png)
+        for cam, m in (masks or {}).items():
+            self._check_image(cam, np.asarray(m, np.uint8), f"frame {frame} mask")
+            write_mask_png(self.mask_path(frame, cam), m)
+        self._rows.append((int(frame), int(t_ns), b, dict(extra or {})))
+        if truth is not None:
+            self.add_truth(frame, truth.centerline_world, truth.tip_world, truth.field_acting_world)
+            if truth.masks:
+                for cam, m in truth.masks.items():
+                    write_mask_png(self.mask_path(frame, cam), m)
+
+    def add_truth(self, frame: int, centerline_world, tip_world, field_acting_world) -> None:
+        c = np.asarray(centerline_world, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"frame {frame}: truth centerline must be (M, 3)")
+        self._truth[int(frame)] = (
+            c,
+            np.asarray(tip_world, np.float64).reshape(3),
+            np.asarray(field_acting_world, np.float64).reshape(3),
+        )
+
+    def set_truth_extra(self, s_m=None, **arrays) -> None:
+        """Arc lengths of the truth centreline nodes and further per-recording truth arrays
+        (per-frame arrays must have one row per frame, in frame order)."""
+        if s_m is not None:
+            self._s_m = np.asarray(s_m, dtype=np.float64)
+        for k, v in arrays.items():
+            self._truth_extra[k] = np.asarray(v)
+
+    # -- finishing
+    def _frames_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow([*BASE_COLUMNS, *self.extra_columns])
+        for frame, t, b, extra in self._rows:
+            vals = ["" if k not in extra else repr(float(extra[k])) for k in self.extra_columns]
+            w.writerow([frame, t, *(repr(float(x)) for x in b), *vals])
+        return buf.getvalue()
+
+    def _recording_yaml(self) -> str:
+        if self.rig_mode == "inline":
+            rig = self.rig.to_dict()
+        elif self.rig_mode == "copy":
+            self.rig.save(self.tmp / "rig.yaml")
+            rig = "rig.yaml"
+        else:
+            rig = self.rig_mode[len("path:") :]
+        doc = {
+            "format": FORMAT_STRING,
+            "name": self.name,
+            "source": self.source,
+            "cameras": self.cameras,
+            "frame_rate_hz": self.frame_rate_hz,
+            "frames": len(self._rows),
+            "T_world_base": self.T_world_base.tolist(),
+            "catheter": catheter_to_dict(self.catheter),
+        }
+        if self.gravity_world is not None:
+            doc["gravity_world"] = self.gravity_world
+        if self._truth:
+            doc["truth"] = {"file": TRUTH_FILE, "masks": MASK_PATTERN}
+        doc.update(self.meta)
+        doc["rig"] = rig
+        return yaml.safe_dump(_plain(doc), sort_keys=False, default_flow_style=None, width=100)
+
+    def _write_truth(self) -> None:
+        frames = [r[0] for r in self._rows]
+        missing = [f for f in frames if f not in self._truth]
+        if missing:
+            raise ValueError(f"truth given for some frames but not for {missing[:5]}")
+        shapes = {self._truth[f][0].shape for f in frames}
+        if len(shapes) != 1:
+            raise ValueError(f"truth centrelines differ in node count: {sorted(shapes)}")
+        arrays = {
+            "frame": np.asarray(frames, np.int64),
+            "centerline": np.stack([self._truth[f][0] for f in frames]),
+            "tip": np.stack([self._truth[f][1] for f in frames]),
+            "field_acting": np.stack([self._truth[f][2] for f in frames]),
+        }
+        if self._s_m is not None:
+            arrays["s_m"] = self._s_m
+        arrays.update(self._truth_extra)
+        np.savez_compressed(self.tmp / TRUTH_FILE, **arrays)
+
+    def close(self) -> Path:
+        """Write the tables and move the recording into place; returns its path."""
+        if self._closed:
+            return self.path
+        try:
+            if not self._rows:
+                raise ValueError("a recording needs at least one frame")
+            for frame, *_ in self._rows:
+                for cam in self.cameras:
+                    if not self.image_path(frame, cam).is_file():
+                        raise ValueError(f"frame {frame} camera {cam!r}: no image was written")
+            atomic_write_text(self.tmp / "frames.csv", self._frames_csv())
+            if self._truth:
+                self._write_truth()
+            atomic_write_text(self.tmp / "recording.yaml", self._recording_yaml())
+            _replace_dir(self.tmp, self.path, self.overwrite)
+        except BaseException:
+            self.abort()
+            raise
+        self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self._closed = True
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _plain(x):
+    """YAML-safe plain Python values (numpy scalars and arrays to floats and lists)."""
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _replace_dir(tmp: Path, final: Path, overwrite: bool) -> None:
+    """Move the finished folder into place; an old one is swapped out first, then removed."""
+    old = None
+    if final.exists():
+        if not overwrite:
+            raise FileExistsError(f"{final} exists")
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_recording(
+    path,
+    frames: Iterable[Frame],
+    *,
+    rig: Rig,
+    catheter: Catheter,
+    frame_rate_hz: float,
+    backgrounds: Mapping[str, np.ndarray] | None = None,
+    **options,
+) -> Path:
+    """Write ``Frame`` objects (images, field, extra columns, truth) as a recording folder.
+
+    Example (convert any reader to the folder format)::
+
+        src = open_recording("some.mcap")
+        write_recording("recordings/mine", src, rig=src.rig, catheter=src.catheter,
+                        frame_rate_hz=src.frame_rate_hz, source="bigmag")
+    """
+    with RecordingWriter(
+        path, rig=rig, catheter=catheter, frame_rate_hz=frame_rate_hz, **options
+    ) as w:
+        for cam, img in (backgrounds or {}).items():
+            w.write_background(cam, img)
+        for fr in frames:
+            if fr.status != "ok":
+                continue
+            w.add_frame(
+                fr.index,
+                fr.t_ns,
+                fr.field_world_T,
+                extra=fr.extra,
+                images=fr.images,
+                truth=fr.truth,
+            )
+    return w.path
