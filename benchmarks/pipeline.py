@@ -1,7 +1,7 @@
 """Per-stage and whole-frame times of the vision chain on the sample recording.
 
 Stages: segmentation (OpenCV), carving (C++), filtering and fitting (NumPy/SciPy, numba), as
-``pipeline/run.py`` composes them, then the refinement from the silhouettes (tip and
+:class:`pipeline.vision.VisionChain` (the chain ``cathtrack run`` runs) composes them, then the refinement from the silhouettes (tip and
 centreline, timed apart: the issue's target counts the first four), on decoded 1936x1216 image pairs held in memory and, for
 the whole frame, also with PNG decoding; two untimed warm-up frames first (numba compiles or
 loads its kernels on first call). Peers measured in the same run:
@@ -28,13 +28,10 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from pipeline.carving import Grid, carve
 from pipeline.config import Config
-from pipeline.filtering import filter_cloud
-from pipeline.fitting import fit_links, fit_links_thesis
+from pipeline.fitting import fit_links_thesis
 from pipeline.recording import open_recording
-from pipeline.run import refine_fit
-from pipeline.segmentation import BackgroundModel, segment
+from pipeline.vision import VisionChain
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,11 +59,10 @@ def main() -> None:
 
     cv2.setNumThreads(1)
     cfg = Config()
+    cfg = cfg.model_copy(update={"carving": cfg.carving.model_copy(update={"threads": 1})})
     rec = open_recording(args.recording)
-    bg = BackgroundModel.from_recording(rec, cfg.segmentation)
-    c = cfg.carving
-    grid = Grid(np.array(c.lo_m), np.array(c.hi_m), c.voxel_m)
-    cams = [rec.rig.cameras[n] for n in rec.cameras]
+    vc = VisionChain.from_recording(rec, cfg)  # the chain `cathtrack run` runs
+    bg = vc.background
     frames = []
     t_decode = []
     for fr in rec:
@@ -86,21 +82,13 @@ def main() -> None:
         t_decode.append(time.perf_counter() - t0)
 
     def chain(fr):
-        """The vision chain on one frame: its outputs and the clock after each stage."""
-        t = [time.perf_counter()]
-        sil = segment(fr.images, bg.for_frame(fr), cfg.segmentation)
-        t.append(time.perf_counter())
-        masks = [sil.masks[n] for n in rec.cameras]
-        cloud = carve(masks, cams, grid, rule=c.rule, outside=c.outside, threads=1)
-        t.append(time.perf_counter())
-        filt = filter_cloud(cloud, cfg.filtering, rec.T_world_base, rec.catheter)
-        t.append(time.perf_counter())
-        fit = fit_links(filt, cfg.fitting, rec.T_world_base, rec.catheter)
-        t.append(time.perf_counter())
-        # the silhouette refinement (tip, then centreline), as the run loop follows it
-        refine_fit(fit, sil.masks, rec.rig.cameras, rec, cfg.fitting)
-        t.append(time.perf_counter())
-        return cloud, filt, fit, t
+        """The vision chain of ``cathtrack run`` on one frame: its trace, stage times, wall."""
+        t0 = time.perf_counter()
+        out, trace = vc.trace(fr)
+        wall = time.perf_counter() - t0
+        if trace is None:
+            raise SystemExit(f"frame {fr.index} dropped: {out.reason}")
+        return trace, out.timings_s, wall
 
     # warm-up, untimed: the numba kernels compile (or load from their cache) on first call
     for fr in frames[:2]:
@@ -114,17 +102,14 @@ def main() -> None:
     n_points = []
     for _ in range(args.repeat):
         for fr in frames:
-            cloud, filt, fit, (t0, t1, t2, t3, t4, t5) = chain(fr)
-            for k, a, b in (
-                ("segmentation", t0, t1),
-                ("carving", t1, t2),
-                ("filtering", t2, t3),
-                ("fitting", t3, t4),
-                ("frame", t0, t4),
-                ("refinement", t4, t5),
-                ("full", t0, t5),
-            ):
-                T[k].append(b - a)
+            trace, ts, wall = chain(fr)
+            cloud, filt, fit = trace.carved, trace.filtered, trace.fit
+            stages = ("segmentation", "carving", "filtering", "fitting")
+            for k in stages:
+                T[k].append(ts.get(k, 0.0))
+            T["frame"].append(sum(ts.get(k, 0.0) for k in stages))
+            T["refinement"].append(ts.get("tip", 0.0) + ts.get("centreline", 0.0))
+            T["full"].append(wall)
             n_points.append(len(cloud))
             # peers
             bgf = bg.for_frame(fr)

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import yaml
 
-from calibration.rig import atomic_write_text
+from pipeline.io import atomic_write_text
 
 BOARD_FORMAT = "cathtrack-board/1"
 BOARD_TYPES = ("charuco", "chessboard")

@@ -26,7 +26,8 @@ from calibration.boards import Board
 from calibration.camera import Camera
 from calibration.extrinsics import detect_synchronised, solve_board_pose
 from calibration.intrinsics import Detection
-from calibration.rig import Rig, atomic_write_text
+from calibration.rig import Rig
+from pipeline.io import atomic_write_text
 
 
 @dataclass

@@ -40,7 +40,8 @@ from scipy.sparse import lil_matrix
 from calibration.boards import Board
 from calibration.camera import Camera
 from calibration.intrinsics import Detection, IntrinsicsResult, detect
-from calibration.rig import Rig, atomic_write_text
+from calibration.rig import Rig
+from pipeline.io import atomic_write_text
 
 MIN_PAIR_VIEWS = 3
 

@@ -29,7 +29,7 @@ import yaml
 
 from calibration.boards import Board
 from calibration.camera import Camera
-from calibration.rig import atomic_write_text
+from pipeline.io import atomic_write_text
 
 INTRINSICS_FORMAT = "cathtrack-intrinsics/1"
 

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from calibration.extrinsics import sidecar_path
-from calibration.rig import Rig, atomic_write_text
+from calibration.rig import Rig
+from pipeline.io import atomic_write_text
 
 COVERAGE_GRID = (8, 6)  # cells across and down each image
 

@@ -4,11 +4,11 @@ How the work is split (and why)
 -------------------------------
 * The frame-independent vision stages (segmentation, carving, filtering, fitting) of a
   recording run in chunks of ``chunk`` frames as separate Dask tasks
-  (:func:`pipeline.run.vision_frames`), so one long recording spreads over every worker.
+  (:class:`pipeline.vision.VisionChain`), so one long recording spreads over every worker.
 * The stateful stages (moving average, PRBM warm start, observers) need the frames in order:
   one task per recording takes the chunk results as Dask dependencies, runs
   :func:`pipeline.run.estimate_sequence` and writes the run folder with
-  :func:`pipeline.run.finish_run`. The task graph is Dask's; there is no scheduler of ours.
+  :func:`pipeline.runfolder.finish_run`. The task graph is Dask's; there is no scheduler of ours.
 * Many recordings are submitted at once and run side by side; earlier recordings get higher
   priority so that finished run folders appear early (and survive an interruption).
 * The run folder is written by the worker that finishes the recording, so on a cluster the
@@ -16,7 +16,7 @@ How the work is split (and why)
 
 Robustness: a recording whose tasks raise is reported as ``failed`` with the reason and its
 remaining tasks are cancelled; the others go on. A recording whose run folder is complete for
-the same input and config (:func:`pipeline.run.run_is_complete`) is ``skipped``. The batch
+the same input and config (:func:`pipeline.runfolder.run_is_complete`) is ``skipped``. The batch
 tables ``batch_summary.csv`` and ``batch_summary.md`` are rewritten atomically after every
 finished recording, so an interrupted batch leaves a table of what is done. An interrupted
 batch on the embedded cluster stops its workers; on an external cluster, tasks that were
@@ -39,8 +39,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from calibration.rig import atomic_write_text
 from pipeline.config import Config
+from pipeline.io import atomic_write_text
 
 STATUS_OK = "ok"
 STATUS_FAILED = "failed"
@@ -113,28 +113,30 @@ def _worker_config(config: Config) -> Config:
     return config.model_copy(update={"carving": config.carving.model_copy(update={"threads": n})})
 
 
-_STAGES = threading.local()  # per worker thread: recently opened recordings and their stages
+_CHAINS = threading.local()  # per worker thread: recently opened recordings and their chains
 
 
-def _cached_stages(run, recording_path: str, config: Config):
-    """(reader, stages) of a recording, reused by the chunks one worker runs of it.
+def _cached_chain(recording_path: str, config: Config):
+    """(reader, vision chain) of a recording, reused by the chunks one worker runs of it.
 
-    ``run.vision_frames`` opens the recording and builds the background model for every call
-    (about 0.25 s on the sample recording, 30 ms per frame at 8-frame chunks); a worker that
-    runs several chunks of one recording builds them once. The key is the run fingerprint
-    (the recording's files and the config), so a changed recording is opened afresh.
+    Opening the recording and building its background model takes about 0.25 s on the sample
+    recording (30 ms per frame at 8-frame chunks); a worker that runs several chunks of one
+    recording builds them once. The key is the run fingerprint (the recording's files and the
+    config), so a changed recording is opened afresh.
     """
-    from pipeline.logger import NullLogger
+    from pipeline.run import open_run_recording
+    from pipeline.runfolder import fingerprint
+    from pipeline.vision import VisionChain
 
-    key = run.fingerprint(recording_path, config)
-    cache = getattr(_STAGES, "entries", None)
+    key = fingerprint(recording_path, config)
+    cache = getattr(_CHAINS, "entries", None)
     if cache is None:
-        cache = _STAGES.entries = OrderedDict()
+        cache = _CHAINS.entries = OrderedDict()
     if key in cache:
         cache.move_to_end(key)
         return cache[key]
-    rec = run.open_run_recording(recording_path, config)
-    entry = (rec, run.make_stages(rec, config, NullLogger()))
+    rec = open_run_recording(recording_path)
+    entry = (rec, VisionChain.from_recording(rec, config))
     cache[key] = entry
     while len(cache) > 2:
         cache.popitem(last=False)
@@ -144,19 +146,20 @@ def _cached_stages(run, recording_path: str, config: Config):
 def vision_chunk(
     recording_path: str, indices: list[int], config: Config
 ) -> tuple[list, float, float]:
-    """Task: the frame-independent stages of ``indices``; returns (outputs, seconds, start).
+    """Task: the vision chain on the frames ``indices``; returns (outputs, seconds, start).
 
-    The same calls as ``run.vision_frames`` (open, stages, ``vision_step`` per frame), with the
-    opened recording kept across chunks. ``start`` is the wall-clock start (Unix s), so that
-    the finishing task can tell how long the recording took from its first chunk on.
+    The opened recording and its chain are kept across chunks. Frames whose images the run's
+    MCAP shows (every ``[logging] image_every``-th) keep their images and masks in the output,
+    so that the sequence task logs them without reading or segmenting a frame again.
+    ``start`` is the wall-clock start (Unix s), so that the finishing task can tell how long
+    the recording took from its first chunk on.
     """
-    from pipeline import run
-
     start = time.time()
     t0 = time.perf_counter()
     cfg = _worker_config(config)
-    rec, st = _cached_stages(run, recording_path, cfg)
-    out = [run.vision_step(rec.frame(i), st) for i in indices]
+    rec, chain = _cached_chain(recording_path, cfg)
+    every = int(config.logging.image_every) if config.logging.mcap else 0
+    out = [chain.process(rec.frame(i), keep_images=every > 0 and i % every == 0) for i in indices]
     if len(out) != len(indices):
         raise RuntimeError(
             f"vision returned {len(out)} outputs for {len(indices)} frames "
@@ -172,11 +175,11 @@ def sequence_and_finish(
 
     ``run.mcap`` gets what ``run_recording`` logs in its second pass (run start, fits,
     estimator shapes, tips, truth, timings) plus the filtered clouds, and the images and masks
-    of every ``image_every``-th frame (read and segmented again here: the vision stages ran on
-    other workers without a logger). It has no raw carved clouds.
+    the vision tasks kept (every ``image_every``-th frame). It has no raw carved clouds.
     """
-    from pipeline import run
-    from pipeline.recording import open_recording
+    from pipeline.logger.runlog import log_estimates, log_preview, log_run_start
+    from pipeline.run import default_logger, estimate_sequence, open_run_recording
+    from pipeline.runfolder import finish_run
 
     _size_thread_pools()
     vision = [v for outputs, _, _ in chunks for v in outputs]
@@ -185,27 +188,16 @@ def sequence_and_finish(
     t0 = time.perf_counter()
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     # The logger's context closes the MCAP on errors and on SIGINT/SIGTERM (pipeline/logger).
-    with run.default_logger(Path(run_dir), config) as logger:
-        rec = open_recording(recording_path, on_bad_frame="drop")
+    with default_logger(Path(run_dir), config) as logger:
+        rec = open_run_recording(recording_path)
         first_t_ns = min((int(v.t_ns) for v in vision), default=0)
-        run.log_run_start(logger, rec, config, recording_path, first_t_ns)
-        info: dict = {}
-        results = run.estimate_sequence(recording_path, vision, config, logger=logger, info=info)
+        log_run_start(logger, rec, config, recording_path, first_t_ns)
+        seq = estimate_sequence(rec, vision, config, logger=logger)
         t1 = time.perf_counter()
-        # images for the MCAP preview: frames are looked up by number in image recordings
-        stages = run.make_stages(rec, config, logger) if getattr(rec, "rig", None) else None
-        position = {int(n): i for i, n in enumerate(getattr(rec, "frame_numbers", []))}
-        for v, r in zip(vision, results, strict=True):
-            if (
-                stages is not None
-                and int(v.index) in position
-                and logger.wants_image(v.t_ns, v.index)
-            ):
-                run.log_frame_images(rec.frame(position[int(v.index)]), stages)
-            run.log_estimates(logger, v, r, cloud=True)
-        summary = run.finish_run(
-            recording_path, run_dir, config, vision, results, logger=logger, info=info
-        )
+        for v, r in zip(vision, seq.results, strict=True):
+            log_preview(logger, v)
+            log_estimates(logger, v, r, cloud=True)
+        summary = finish_run(rec, recording_path, run_dir, config, vision, seq)
     t2 = time.perf_counter()
     return {
         "summary": summary,
@@ -386,7 +378,7 @@ def run_batch(
     t_batch = time.perf_counter()
 
     from pipeline.recording import open_recording
-    from pipeline.run import run_is_complete
+    from pipeline.runfolder import run_is_complete
 
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1 frame, got {chunk}")

@@ -98,7 +98,7 @@ class ComplianceModel:
 
     def save(self, path: str | Path) -> None:
         """Write the YAML atomically (temporary file, then rename)."""
-        from calibration.rig import atomic_write_text
+        from pipeline.io import atomic_write_text
 
         atomic_write_text(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
 

@@ -65,10 +65,10 @@ def _references(rec) -> dict[int, dict]:
     return {fr.index: dict(fr.references) for fr in rec if fr.references}
 
 
-def vision_from_logged(fr: ReplayFrame, rec, config: Config, references: dict | None = None):
-    """The run loop's per-frame VisionOutput rebuilt from what the MCAP logged (fit re-run)."""
-    from pipeline.fitting import fit_links, linkfit_from_centreline, with_tip
-    from pipeline.run import VisionOutput
+def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
+    """The run's per-frame VisionOutput rebuilt from what the MCAP logged: the chain's fit
+    re-run on the logged cloud, then placed on the logged refinements (image stages)."""
+    from pipeline.types import VisionOutput
 
     field = fr.field_world_T if fr.field_world_T is not None else np.full(3, np.nan)
     common = {
@@ -82,15 +82,15 @@ def vision_from_logged(fr: ReplayFrame, rec, config: Config, references: dict | 
     if fr.cloud_world is None or fr.field_world_T is None:
         reason = fr.reason or "no filtered cloud in the run's MCAP"
         return VisionOutput(status="dropped", reason=reason, **common)
-    cloud = Cloud(np.asarray(fr.cloud_world, dtype=np.float64), voxel_m=config.carving.voxel_m)
+    cloud = Cloud(np.asarray(fr.cloud_world, dtype=np.float64), voxel_m=chain.grid.voxel_m)
     try:
-        fit = fit_links(cloud, config.fitting, rec.T_world_base, rec.catheter)
+        fit = chain.fit(cloud)
     except ValueError as e:
         return VisionOutput(status="dropped", reason=str(e), **common)
     if fr.centerline_refined_world is not None:  # the silhouettes' centreline: logged
-        fit = linkfit_from_centreline(fr.centerline_refined_world, config.fitting, rec.T_world_base)
+        fit = chain.fit_centreline(fr.centerline_refined_world)
     elif fr.tip_refined_world is not None:  # the run's silhouette tip: an image stage, logged
-        fit = with_tip(fit, fr.tip_refined_world, rec.T_world_base)
+        fit = chain.with_tip(fit, fr.tip_refined_world)
     force = None
     if all(k in fr.extra for k in ("F_x", "F_y", "F_z")):
         force = np.array([fr.extra[k] for k in ("F_x", "F_y", "F_z")], dtype=np.float64)
@@ -114,9 +114,11 @@ def replay(
     config: Config | None = None,
 ) -> dict:
     """Replay a run's MCAP into ``out_dir`` (results.csv, replay.json); returns replay.json's content."""
-    from calibration.rig import atomic_write_text
-    from pipeline import run as run_mod
+    from pipeline.io import atomic_write_text
     from pipeline.recording import open_recording
+    from pipeline.run import estimate_sequence
+    from pipeline.runfolder import estimator_names, results_csv
+    from pipeline.vision import VisionChain
 
     run_mcap = Path(run_mcap)
     cfg = config or replay_config(run_mcap)
@@ -129,13 +131,12 @@ def replay(
             "(the run loop calls pipeline.logger.runlog.log_frame_inputs and logger.result per frame)"
         )
     references = _references(rec)
-    vision = [vision_from_logged(fr, rec, cfg, references.get(fr.index)) for fr in frames]
-    results = run_mod.estimate_sequence(rec_path, vision, cfg)
+    chain = VisionChain.from_recording(rec, cfg, background=False)
+    vision = [vision_from_logged(fr, chain, references.get(fr.index)) for fr in frames]
+    results = estimate_sequence(rec, vision, cfg).results
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(
-        out / "results.csv", run_mod.results_csv(results, run_mod.estimator_names(results))
-    )
+    atomic_write_text(out / "results.csv", results_csv(results, estimator_names(results)))
     atomic_write_text(out / "config.toml", cfg.to_toml())
     logged_status = {fr.index: fr.status for fr in frames}
     changed = [r.index for r in results if r.status != logged_status.get(r.index)]
@@ -145,7 +146,7 @@ def replay(
         "recording": str(rec_path),
         "frames": len(frames),
         "with_cloud": sum(fr.cloud_world is not None for fr in frames),
-        "estimators": run_mod.estimator_names(results),
+        "estimators": estimator_names(results),
         "status_changed": changed,
     }
     atomic_write_text(out / "replay.json", json.dumps(info, indent=2) + "\n")

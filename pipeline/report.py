@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.rig import atomic_write_text, default_mode
+from pipeline.io import atomic_write_text, default_mode
 
 try:  # Python 3.11+
     import tomllib

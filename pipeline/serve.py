@@ -19,7 +19,6 @@ and stops.
 
 from __future__ import annotations
 
-import inspect
 import tempfile
 import threading
 import time
@@ -388,16 +387,15 @@ def _serve_recording(
         logger = PacedLogger(inner, speed, on_frame=tick)
         t0 = time.monotonic()
         with logger:
-            runner = None if inputs_only else _run_loop_with_logger()
-            if runner is not None:
-                with tempfile.TemporaryDirectory(prefix="cathtrack-serve-") as tmp:
-                    runner(source, config, logger, Path(out) if out is not None else Path(tmp))
-            else:
-                if not inputs_only:
-                    echo(
-                        "the run loop does not take a logger yet: streaming the recording's inputs"
-                    )
+            if inputs_only:
                 stream_recording_inputs(rec, logger)
+            else:
+                from pipeline.run import run_recording  # the run loop, with our logger
+
+                with tempfile.TemporaryDirectory(prefix="cathtrack-serve-") as tmp:
+                    run_dir = Path(out) if out is not None else Path(tmp)
+                    run_recording(source, run_dir, config, logger_factory=lambda _o, _c: logger,
+                                  progress=False)  # fmt: skip
         stats.messages = inner.message_count
         stats.wall_s = time.monotonic() - t0
         echo(f"sent {stats.messages} messages of {stats.frames} frames in {stats.wall_s:.1f} s")
@@ -405,29 +403,6 @@ def _serve_recording(
         return stats
     finally:
         server.stop()
-
-
-def _run_loop_with_logger():
-    """A callable ``(source, config, logger, out_dir)`` running ``pipeline.run.run_recording``
-    with our logger (through its ``logger=`` or ``logger_factory=`` parameter), else None."""
-    try:
-        from pipeline import run as run_mod
-    except ImportError:
-        return None
-    fn = getattr(run_mod, "run_recording", None)
-    if fn is None:
-        return None
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return None
-    if "logger" in params:
-        return lambda src, cfg, logger, out: fn(src, out, cfg, logger=logger, progress=False)
-    if "logger_factory" in params:
-        return lambda src, cfg, logger, out: fn(
-            src, out, cfg, logger_factory=lambda _o, _c: logger, progress=False
-        )
-    return None
 
 
 __all__ = ["McapStreamer", "PacedLogger", "Pacer", "ServeStats", "serve", "stream_recording_inputs"]

@@ -158,6 +158,32 @@ class ObserverEstimate:
 
 
 @dataclass(frozen=True)
+class VisionOutput:
+    """What the vision chain (pipeline/vision.py) keeps of one frame: small and picklable, so
+    that batch workers can hand it to the sequence task."""
+
+    index: int
+    t_ns: int
+    status: Status
+    reason: str
+    field_world_T: np.ndarray  # (3,) T as commanded (non-finite where the recording has none)
+    gradient_force_world_N: np.ndarray | None = None
+    fit: LinkFit | None = None
+    cloud_world: np.ndarray | None = None  # filtered cloud, float32 (N, 3) m
+    tip_refined_world: np.ndarray | None = None  # the silhouettes' tip (pipeline/tip.py)
+    # the centreline refined against the silhouettes (pipeline/centreline.py), if any
+    centerline_refined_world: np.ndarray | None = None
+    truth_tip_world: np.ndarray | None = None
+    truth_centerline_world: np.ndarray | None = None
+    references: Mapping[str, np.ndarray] = field(default_factory=dict)
+    timings_s: Mapping[str, float] = field(default_factory=dict)
+    metrics: Mapping[str, float] = field(default_factory=dict)
+    # (image, mask) by camera, kept only when asked (batch workers keep those of the frames
+    # the run's MCAP shows, so that its sequence task logs them without decoding them again)
+    previews: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None
+
+
+@dataclass(frozen=True)
 class FrameResult:
     """What the run keeps of a frame: per estimator, a tip (3,) in m; timings in s."""
 

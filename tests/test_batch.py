@@ -22,7 +22,8 @@ from pipeline.batch import STATUS_FAILED, STATUS_INTERRUPTED, STATUS_OK, STATUS_
 from pipeline.cli import app
 from pipeline.config import Config
 from pipeline.recording.bigmag_csv import write_bigmag_csv
-from pipeline.run import run_is_complete, run_recording
+from pipeline.run import run_recording
+from pipeline.runfolder import run_is_complete
 
 distributed = pytest.importorskip("distributed")
 

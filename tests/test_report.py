@@ -20,7 +20,8 @@ from pipeline.config import Config
 from pipeline.metrics import axis_stats_mm, error_stats_mm
 from pipeline.recording import open_recording
 from pipeline.report import PLOTS, headline_rows, load_run, write_run_report
-from pipeline.run import RESULT_COLUMNS, run_recording
+from pipeline.run import run_recording
+from pipeline.runfolder import RESULT_COLUMNS
 from pipeline.simulate.scenarios import simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 
 from pipeline.logger import Logger
+from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, SHAPE_COLORS, TIP_REFINED_TOPIC
 
 
 def versions() -> dict[str, str]:
@@ -136,4 +137,83 @@ def log_frame_outcome(logger: Logger, vision, result, *, cloud: bool = False) ->
     logger.result(vision.t_ns, result)
 
 
-__all__ = ["log_frame_inputs", "log_frame_outcome", "log_run_start", "run_attachments", "versions"]
+# DESIGN.md's shape topics: the first estimator of each list that the run has is drawn.
+ESTIMATOR_SHAPE_TOPICS = (
+    (
+        "/prbm/shape",
+        ("prbm_identified", "prbm_cubic", "prbm_physics", "prbm_initial"),
+        (1.0, 0.5, 0.1, 1.0),
+    ),
+    ("/observer/shape", ("ekf", "luenberger"), (0.9, 0.2, 0.9, 1.0)),
+)
+
+
+def log_preview(logger: Logger, v) -> None:
+    """The images and masks a VisionOutput kept (``previews``), as the chain logs them."""
+    for cam, (image, mask) in (v.previews or {}).items():
+        logger.image(v.t_ns, cam, image, kind="image", frame_index=v.index)
+        logger.image(v.t_ns, cam, mask, kind="mask", frame_index=v.index)
+
+
+def log_estimates(logger: Logger, v, r, *, cloud: bool = False) -> None:
+    """Per-frame outputs of pass 2 (``v`` a VisionOutput, ``r`` its FrameResult): field and
+    result (what replay needs), fitted links,
+    estimator shapes, tips and errors, truth, timings. ``cloud``: also the filtered cloud
+    (batch runs, whose pass 1 ran on workers without a logger)."""
+    t = v.t_ns
+    log_frame_outcome(logger, v, r, cloud=cloud)
+    if v.tip_refined_world is not None:  # an image-stage output replay cannot recompute
+        x, y, z = (float(c) for c in v.tip_refined_world)
+        logger.scalars(TIP_REFINED_TOPIC, t, {"tip_x_m": x, "tip_y_m": y, "tip_z_m": z})
+    if v.centerline_refined_world is not None:  # likewise (stored as float64: exact)
+        logger.shape(
+            CENTRELINE_REFINED_TOPIC,
+            t,
+            v.centerline_refined_world,
+            color=SHAPE_COLORS[CENTRELINE_REFINED_TOPIC],
+        )
+    if v.fit is not None:
+        logger.shape("/fit/links", t, v.fit.joints_world, color=(0.1, 0.8, 0.2, 1.0))
+        logger.scalars("/fit/metrics", t, _fit_metrics(v.fit))
+    for topic, names, color in ESTIMATOR_SHAPE_TOPICS:
+        name = next((n for n in names if n in r.joints_world), None)
+        if name is not None:
+            logger.shape(topic, t, r.joints_world[name], color=color)
+    if v.truth_centerline_world is not None:
+        logger.shape("/truth/shape", t, v.truth_centerline_world, color=(1.0, 1.0, 1.0, 0.8))
+    tip = {}
+    for name, p in r.tips_world.items():
+        tip.update(
+            {f"{name}_x_m": float(p[0]), f"{name}_y_m": float(p[1]), f"{name}_z_m": float(p[2])}
+        )
+        if r.truth_tip_world is not None:
+            tip[f"{name}_err_mm"] = float(np.linalg.norm(np.asarray(p) - r.truth_tip_world) * 1e3)
+    logger.scalars("/tip", t, tip)
+    logger.scalars("/timing", t, {f"{k}_ms": 1e3 * s for k, s in r.timings_s.items()})
+    if r.status != "ok":
+        logger.log(t, "warning", f"frame {r.index} dropped: {r.reason}")
+
+
+def _fit_metrics(fit) -> dict[str, float]:
+    m = {
+        "curvature_global_per_m": fit.curvature_global_per_m,
+        "tip_x_m": fit.tip_x_m,
+        "tip_d_m": fit.tip_d_m,
+        "tip_alpha_deg": float(np.degrees(fit.tip_alpha_rad)),
+        "residual_rms_mm": fit.residual_rms_m * 1e3,
+    }
+    for i, (a, b) in enumerate(np.degrees(fit.theta)):
+        m[f"theta{i}_x_deg"], m[f"theta{i}_y_deg"] = float(a), float(b)
+    return m
+
+
+__all__ = [
+    "ESTIMATOR_SHAPE_TOPICS",
+    "log_estimates",
+    "log_frame_inputs",
+    "log_frame_outcome",
+    "log_preview",
+    "log_run_start",
+    "run_attachments",
+    "versions",
+]

@@ -481,8 +481,8 @@ def validate_prbm(out, recording=None, config=None, *, vision: str = "pipeline",
     """Run C1-C4 and write ``out/results.json``, ``out/report.md``, plots and the identified
     compliance files. Without ``recording`` the helix scenario is simulated into ``out/helix``
     (``frames`` limits it; the thesis' 1640 by default)."""
-    from calibration.rig import atomic_write_text
     from pipeline.config import Config
+    from pipeline.io import atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -17,22 +17,19 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from calibration.rig import atomic_write_text
-from pipeline.carving import Grid, carve
 from pipeline.config import Config, FittingConfig
-from pipeline.filtering import filter_cloud, phantom_fraction
+from pipeline.filtering import phantom_fraction
 from pipeline.fitting import fit_circle, fit_links, menger_curvature
+from pipeline.io import atomic_write_text
 from pipeline.recording import open_recording
-from pipeline.run import refine_fit
-from pipeline.segmentation import BackgroundModel, segment
-from pipeline.types import Cloud, Silhouettes
+from pipeline.types import Cloud
 from pipeline.ultrasound import sweep
+from pipeline.vision import VisionChain, VisionTrace
 
 # (scenario, frames, every): small subsets of the thesis' protocols
 SCENARIOS = {
@@ -97,79 +94,41 @@ def _scenario(out: Path, name: str, progress: bool) -> Path:
     return path
 
 
-class _Chain:
-    """The vision stages of one recording, composed as pipeline/run.py composes them."""
+class _Protocol:
+    """One scenario's recording and the vision chain of ``cathtrack run`` on it
+    (pipeline/vision.py), with the per-stage times of every frame it processed."""
 
-    def __init__(self, path: Path, config: Config):
+    def __init__(self, path: Path, config: Config, fitting: FittingConfig | None = None):
         self.rec = open_recording(path)
-        self.cfg = config
-        c = config.carving
-        self.grid = Grid(np.array(c.lo_m), np.array(c.hi_m), c.voxel_m)
-        self.bg = BackgroundModel.from_recording(self.rec, config.segmentation)
-        self.cams = [self.rec.rig.cameras[n] for n in self.rec.cameras]
-        self.times: dict[str, list[float]] = {
-            "segmentation": [],
-            "carving": [],
-            "filtering": [],
-            "fitting": [],
-            "refinement": [],
-        }
-        self.refined = False
-
-    @property
-    def tip_margin_m(self) -> float:
-        """How much of the body before the magnet :func:`body_curvature` leaves out: the
-        carved fit extrapolates the last 7.5 mm (the magnet's phantom reaches over it); the
-        refined centreline measures it up to where the magnet hides it, then joins the magnet."""
-        return 0.5e-3 if self.refined else 7.5e-3
+        self.cfg = config if fitting is None else config.model_copy(update={"fitting": fitting})
+        self.chain = VisionChain.from_recording(self.rec, self.cfg)
+        self.times: dict[str, list[float]] = {}
 
     def frames(self):
         for fr in self.rec:
             if fr.status == "ok":
                 yield fr
 
-    def cloud(self, fr):
-        t0 = time.perf_counter()
-        sil = segment(fr.images, self.bg.for_frame(fr), self.cfg.segmentation)
-        self.times["segmentation"].append(time.perf_counter() - t0)
-        carved, filt = self.carve_filter(sil.masks)
-        return sil, carved, filt
+    def trace(self, fr) -> VisionTrace:
+        """The frame through the chain; raises ValueError with the reason it was dropped."""
+        out, trace = self.chain.trace(fr)
+        if trace is None:
+            raise ValueError(out.reason)
+        for k, v in out.timings_s.items():
+            self.times.setdefault(k, []).append(v)
+        return trace
 
-    def carve_filter(self, masks):
-        """Carving and filtering of silhouettes by camera name."""
-        t1 = time.perf_counter()
-        c = self.cfg.carving
-        carved = carve(
-            [masks[n] for n in self.rec.cameras],
-            self.cams,
-            self.grid,
-            rule=c.rule,
-            outside=c.outside,
-        )
-        t2 = time.perf_counter()
-        filt = filter_cloud(
-            carved,
-            self.cfg.filtering,
-            T_world_base=self.rec.T_world_base,
-            catheter=self.rec.catheter,
-        )
-        self.times["carving"].append(t2 - t1)
-        self.times["filtering"].append(time.perf_counter() - t2)
-        return carved, filt
 
-    def fit(self, cloud, fitting: FittingConfig | None = None, sil=None):
-        """The link fit; with ``sil`` refined from the silhouettes (tip and centreline, as
-        ``[fitting] refine_tip`` / ``refine_centreline`` ask) as ``cathtrack run`` does."""
-        fc = fitting or self.cfg.fitting
-        t0 = time.perf_counter()
-        f = fit_links(cloud, fc, self.rec.T_world_base, self.rec.catheter)
-        self.times["fitting"].append(time.perf_counter() - t0)
-        if sil is not None:
-            t0 = time.perf_counter()
-            f, _, cl, _ = refine_fit(f, sil.masks, self.rec.rig.cameras, self.rec, fc)
-            self.refined = cl is not None
-            self.times["refinement"].append(time.perf_counter() - t0)
-        return f
+def _tip_margin_m(trace: VisionTrace) -> float:
+    """How much of the body before the magnet :func:`body_curvature` leaves out: the carved
+    fit extrapolates the last 7.5 mm (the magnet's phantom reaches over it); the refined
+    centreline measures it up to where the magnet hides it, then joins the magnet."""
+    refined = trace.refinement is not None and trace.refinement.centreline is not None
+    return 0.5e-3 if refined else 7.5e-3
+
+
+def _final_fit(trace: VisionTrace):
+    return trace.fit if trace.refinement is None else trace.refinement.fit
 
 
 def _arc_position(C: np.ndarray) -> np.ndarray:
@@ -221,7 +180,7 @@ def _outline_noise(mask: np.ndarray, a_px: float, rng) -> np.ndarray:
     return sdf + rng.uniform(-a_px, a_px, sdf.shape) > 0
 
 
-def _noise_protocols(ch: _Chain, clouds: list, fitting: FittingConfig) -> dict:
+def _noise_protocols(ch: _Protocol, clouds: list) -> dict:
     """Thesis .2.5: uniform noise of 10, 50 and 90 % of the body radius, the mean shift of the
     joints against the noise-free result (mm). Three readings:
 
@@ -247,11 +206,13 @@ def _noise_protocols(ch: _Chain, clouds: list, fitting: FittingConfig) -> dict:
             P = filt.points_world.copy()
             P[:, :2] += rng.uniform(-a, a, (len(P), 2))  # thesis .2.5: uniform, on x and y
             noisy = Cloud(P, filt.voxel_m)
-            for dest, kw, ref in ((cloud_s, {}, f_cloud), (chain_s, {"sil": sil}, f_chain)):
-                try:
-                    dest.append(shift(ch.fit(noisy, fitting, **kw), ref))
-                except ValueError:
-                    dest.append(float("nan"))
+            try:
+                f_noisy = ch.chain.fit(noisy)
+                cloud_s.append(shift(f_noisy, f_cloud))
+                chain_s.append(shift(ch.chain.refine(f_noisy, sil.masks).fit, f_chain))
+            except ValueError:
+                cloud_s.append(float("nan"))
+                chain_s.append(float("nan"))
             masks = {}
             for name, m in sil.masks.items():
                 cam = ch.rec.rig.cameras[name]
@@ -259,9 +220,8 @@ def _noise_protocols(ch: _Chain, clouds: list, fitting: FittingConfig) -> dict:
                 a_px = a * 0.5 * (cam.K[0, 0] + cam.K[1, 1]) / z
                 masks[name] = _outline_noise(m, a_px, rng)
             try:
-                _, filt_n = ch.carve_filter(masks)
-                f = ch.fit(filt_n, fitting, sil=Silhouettes(masks))
-                outline_s.append(shift(f, f_chain))
+                f = ch.chain.fit(ch.chain.filter(ch.chain.carve(masks)))
+                outline_s.append(shift(ch.chain.refine(f, masks).fit, f_chain))
             except ValueError:
                 outline_s.append(float("nan"))
         out[f"A2_noise_joint_shift_mm_{frac}"] = float(1e3 * np.nanmean(cloud_s))
@@ -277,10 +237,12 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     phantom = {"carved": [], "filtered": []}
     iou = []
 
-    def chain(name):
-        return _Chain(_scenario(out, name, progress), config)
+    def chain(name, **fitting):
+        fc = config.fitting.model_copy(update=fitting) if fitting else None
+        return _Protocol(_scenario(out, name, progress), config, fc)
 
-    def account(ch, sil, carved, filt, fr):
+    def account(ch, trace, fr):
+        sil, carved, filt = trace.silhouettes, trace.carved, trace.filtered
         cat = ch.rec.catheter
         C = fr.truth.centerline_world
         tol = config.carving.voxel_m * 0.87
@@ -293,17 +255,15 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
                 iou.append(float((m & t).sum() / max((m | t).sum(), 1)))
 
     # ---- A1: 60 deg constant curvature, 7 links (8 origins as Tab. 3.1)
-    ch = chain("constant-curvature")
+    ch = chain("constant-curvature", n_links=7)
     cat = ch.rec.catheter
     k_true = math.radians(60.0) / cat.body_length_m
     a1_glob, a1_tri, a1_cent, noise_clouds = [], [], [], []
-    fc7 = ch.cfg.fitting.model_copy(update=dict(n_links=7))
     for fr in ch.frames():
         try:
-            sil, carved, filt = ch.cloud(fr)
-            account(ch, sil, carved, filt, fr)
-            f_cloud = ch.fit(filt, fc7)  # the noise protocol perturbs the cloud alone
-            f = ch.fit(filt, fc7, sil=sil)
+            tr = ch.trace(fr)
+            account(ch, tr, fr)
+            f = _final_fit(tr)
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A1 frame {fr.index}: {e}")
             continue
@@ -312,12 +272,14 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         a1_glob.append(_pct(r, 1 / k_true))
         kt = menger_curvature(Jb[:-2], Jb[1:-1], Jb[2:])
         a1_tri.append(np.max(np.abs(_pct(1 / kt, 1 / k_true))) if kt.size else float("nan"))
-        a1_cent.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), 1 / k_true))
-        noise_clouds.append((filt, f_cloud, sil, f))
+        a1_cent.append(_pct(1 / body_curvature(f, cat, tip_margin_m=_tip_margin_m(tr)), 1 / k_true))
+        # the noise protocol perturbs the cloud alone: its reference is the cloud's own fit
+        noise_clouds.append((tr.filtered, tr.fit, tr.silhouettes, f))
     res["A1_radius_global_err_pct"] = float(np.nanmean(np.abs(a1_glob)))
     res["A1_radius_triple_max_err_pct"] = float(np.nanmax(a1_tri))
     res["A1_radius_centreline_err_pct"] = float(np.nanmean(np.abs(a1_cent)))
-    timing.update({k: list(v) for k, v in ch.times.items()})
+    for k, v in ch.times.items():
+        timing.setdefault(k, []).extend(v)
 
     ch_a1 = ch
     # ---- A2: bend sweep 1..180 deg (every 10th frame) and the noise protocol on A1's clouds
@@ -325,9 +287,9 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     bends, errs, errs_joint = [], [], []
     for fr in ch.frames():
         try:
-            sil, carved, filt = ch.cloud(fr)
-            account(ch, sil, carved, filt, fr)
-            f = ch.fit(filt, sil=sil)
+            tr = ch.trace(fr)
+            account(ch, tr, fr)
+            f = _final_fit(tr)
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A2 frame {fr.index}: {e}")
             continue
@@ -335,7 +297,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         sC = _arc_position(C)
         _, _, r_true, _ = fit_circle(C[sC <= cat.body_length_m])
         bends.append(math.degrees(cat.body_length_m / r_true))
-        errs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), r_true))
+        errs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=_tip_margin_m(tr)), r_true))
         rj = _radius(body_joints(f, cat))
         errs_joint.append(_pct(rj, r_true))
     bends, errs = np.array(bends), np.array(errs)
@@ -351,17 +313,16 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         "err_pct": errs.tolist(),
         "err_joints_pct": list(map(float, errs_joint)),
     }
-    res.update(_noise_protocols(ch_a1, noise_clouds, fc7))
+    res.update(_noise_protocols(ch_a1, noise_clouds))
     for k, v in ch.times.items():
         timing.setdefault(k, []).extend(v)
 
     # ---- A3: the printed two-curvature rod, 19 links, breaks found automatically
-    ch = chain("two-curvature")
+    ch = chain("two-curvature", n_links=19)
     k1, k2, nbreaks, profile = [], [], [], None
     for fr in ch.frames():
         try:
-            sil, carved, filt = ch.cloud(fr)
-            f = ch.fit(filt, ch.cfg.fitting.model_copy(update=dict(n_links=19)), sil=sil)
+            f = _final_fit(ch.trace(fr))
         except ValueError as e:
             series.setdefault("dropped", []).append(f"A3 frame {fr.index}: {e}")
             continue
@@ -377,7 +338,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
 
     # ---- B2 / B3: rotating 60 deg bend; tip parameters; radius from stereo and ultrasound
     ch = chain("rotation")
-    tr = ch.rec.truth_arrays()
+    truth = ch.rec.truth_arrays()
     fidx = {int(n): i for i, n in enumerate(ch.rec.frame_numbers)}
     ex, ed, ea, rs, ru, ru_mean = [], [], [], [], [], []
     b2 = {"x": [], "d": [], "alpha": [], "x_true": [], "d_true": [], "alpha_true": []}
@@ -385,14 +346,14 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     fit_us = ch.cfg.fitting.model_copy(update=dict(march_step_m=0.005, magnet_length_m=0.0))
     for fr in ch.frames():
         try:
-            sil, carved, filt = ch.cloud(fr)
-            account(ch, sil, carved, filt, fr)
-            f = ch.fit(filt, sil=sil)
+            tr = ch.trace(fr)
+            account(ch, tr, fr)
+            f, filt = _final_fit(tr), tr.filtered
         except ValueError as e:
             series.setdefault("dropped", []).append(f"B frame {fr.index}: {e}")
             continue
         i = fidx[int(fr.index)] if int(fr.index) in fidx else fr.index
-        x_t, d_t, a_t = (float(tr[k][i]) for k in ("tip_x_m", "tip_d_m", "tip_alpha_rad"))
+        x_t, d_t, a_t = (float(truth[k][i]) for k in ("tip_x_m", "tip_d_m", "tip_alpha_rad"))
         ex.append(_pct(f.tip_x_m, x_t))
         ed.append(_pct(f.tip_d_m, d_t))
         ea.append(_wrap_deg(f.tip_alpha_rad - a_t))
@@ -402,7 +363,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         b2["d_true"].append(d_t)
         b2["alpha_true"].append(a_t)
         r_true = cat.body_length_m / math.radians(60.0)
-        rs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=ch.tip_margin_m), r_true))
+        rs.append(_pct(1 / body_curvature(f, cat, tip_margin_m=_tip_margin_m(tr)), r_true))
         for mode, dest in (("circle", ru), ("mean", ru_mean)):
             sw = sweep(filt, us_cfg.model_copy(update=dict(centre_fit=mode)), t0_ns=fr.t_ns)
             try:
@@ -432,8 +393,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
     errs_tip, dropped = [], 0
     for fr in ch.frames():
         try:
-            sil, carved, filt = ch.cloud(fr)
-            f = ch.fit(filt, sil=sil)
+            f = _final_fit(ch.trace(fr))
         except ValueError:
             dropped += 1
             continue

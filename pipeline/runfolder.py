@@ -1,0 +1,194 @@
+"""The run folder (DESIGN.md "Run folder"; README "The run folder"): what a finished run leaves.
+
+``results.csv`` (one row per frame and estimator), ``summary.json`` (frames, drops, error
+statistics, timings, versions, the input fingerprint), ``config.toml`` (the effective config),
+``compliance.yaml`` when the run identified one, and ``report.html``. Every file is written
+atomically; :func:`run_is_complete` tells a finished run of the same inputs (batch resume).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import Config
+from pipeline.io import atomic_write_text
+from pipeline.logger.runlog import versions
+from pipeline.metrics import axis_stats_mm, error_stats_mm
+from pipeline.report import write_run_report
+from pipeline.types import FrameResult, VisionOutput
+
+RUN_FORMAT = "cathtrack-run/1"
+
+
+@dataclass
+class SequenceResult:
+    """What the estimator pass (:func:`pipeline.run.estimate_sequence`) returns: a result per
+    frame, the identified compliance (None if not identified), the data-driven EKF noises
+    (``ekf_measurement_std_rad``, ``ekf_tip_std_m``) and notes such as a skipped
+    identification."""
+
+    results: list[FrameResult]
+    identification: object | None = None
+    ekf_noise: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def fingerprint(recording_path, config: Config) -> str:
+    """Identity of a run's inputs: the recording's files (names, sizes, mtimes) and the config."""
+    h = hashlib.sha256(config.to_toml().encode())
+    root = Path(recording_path)
+    if root.is_file():  # a single-file recording and its sidecars (x.csv, x.bigmag.yaml, x.npz)
+        files = sorted(p for p in root.parent.glob(f"{root.stem}.*") if p.is_file())
+        root = root.parent
+    else:
+        files = sorted(p for p in root.rglob("*") if p.is_file())
+    for p in files:
+        s = p.stat()
+        h.update(f"{p.relative_to(root)}:{s.st_size}:{s.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def run_is_complete(out_dir, recording_path, config: Config) -> bool:
+    """True when ``out_dir`` holds a finished run of the same recording and config."""
+    try:
+        summary = json.loads((Path(out_dir) / "summary.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+    return summary.get("fingerprint") == fingerprint(recording_path, config) and all(
+        (Path(out_dir) / name).exists() for name in ("results.csv", "config.toml")
+    )
+
+
+RESULT_COLUMNS = [
+    "frame", "t_ns", "estimator", "status", "reason",
+    "tip_x_m", "tip_y_m", "tip_z_m", "err_x_mm", "err_y_mm", "err_z_mm", "err_mm",
+]  # fmt: skip
+
+
+def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> str:
+    """One row per frame and estimator; errors where truth exists (mm)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(RESULT_COLUMNS)
+    for r in results:
+        truth = r.truth_tip_world
+        for name in estimators:
+            tip = r.tips_world.get(name)
+            if tip is None:
+                status = "dropped"
+                reason = r.reason or f"{name}: no estimate"
+                w.writerow([r.index, r.t_ns, name, status, reason] + [""] * 7)
+                continue
+            tip = np.asarray(tip, dtype=np.float64)
+            row = [r.index, r.t_ns, name, "ok", ""] + [repr(float(x)) for x in tip]
+            if truth is not None:
+                d = (tip - np.asarray(truth)) * 1e3
+                row += [repr(float(x)) for x in d] + [repr(float(np.linalg.norm(d)))]
+            else:
+                row += [""] * 4
+            w.writerow(row)
+    return buf.getvalue()
+
+
+def estimator_names(results: Sequence[FrameResult]) -> list[str]:
+    """Estimators in order of first appearance: the column order of results.csv."""
+    names: list[str] = []
+    for r in results:
+        for k in r.tips_world:
+            if k not in names:
+                names.append(k)
+    return names
+
+
+def summarize(recording_name: str, results: Sequence[FrameResult], fp: str) -> dict:
+    """summary.json: frames, drops with reasons, tip error statistics per estimator, timings."""
+    names = estimator_names(results)
+    errors = {}
+    for name in names:
+        diffs = [
+            np.asarray(r.tips_world[name]) - np.asarray(r.truth_tip_world)
+            for r in results
+            if name in r.tips_world and r.truth_tip_world is not None
+        ]
+        if diffs:
+            d = np.asarray(diffs)
+            errors[name] = error_stats_mm(np.linalg.norm(d, axis=1)) | axis_stats_mm(d)
+    stages = sorted({k for r in results for k in r.timings_s})
+    timings = {}
+    for s in stages:
+        t = np.array([r.timings_s[s] for r in results if s in r.timings_s])
+        timings[s] = {
+            "median_ms": float(np.median(t) * 1e3),
+            "mean_ms": float(t.mean() * 1e3),
+            "n": int(t.size),
+        }
+    ok = [r for r in results if r.status == "ok"]
+    return {
+        "format": RUN_FORMAT,
+        "recording": recording_name,
+        "fingerprint": fp,
+        "frames": len(results),
+        "processed": len(ok),
+        "dropped": [{"frame": r.index, "reason": r.reason} for r in results if r.status != "ok"],
+        "estimators": names,
+        "tip_error": errors,
+        "timings": timings,
+        "versions": versions(),
+    }
+
+
+def _refinement_summary(vision: Sequence[VisionOutput]) -> dict:
+    """How many tracked frames the silhouettes refined (tip, centreline), and the medians of
+    their misfits (px): a run whose frames fall back to the carved fit shows it here."""
+    ok = [v for v in vision if v.status == "ok"]
+    out: dict = {"frames_ok": len(ok)}
+    for what in ("tip", "centreline"):
+        rms = [
+            v.metrics[f"{what}_refine_rms_px"] for v in ok if f"{what}_refine_rms_px" in v.metrics
+        ]
+        out[what] = len(rms)
+        out[f"{what}_rms_px_median"] = float(np.median(rms)) if rms else None
+    return out
+
+
+def finish_run(
+    rec,
+    recording_path,
+    out_dir,
+    config: Config,
+    vision: Sequence[VisionOutput],
+    seq: SequenceResult,
+) -> dict:
+    """Write results.csv, summary.json, config.toml (and the identified compliance.yaml)
+    atomically; returns the summary. ``rec`` is the opened recording, ``seq`` what
+    :func:`pipeline.run.estimate_sequence` returned."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(rec.name, seq.results, fingerprint(recording_path, config))
+    summary["notes"] = list(seq.notes)
+    summary["refined"] = _refinement_summary(vision)
+    ident = seq.identification
+    if ident is not None:
+        summary["identification"] = {
+            "model": ident.model,
+            "delay_frames": int(ident.delay_frames),
+            "cond": float(ident.cond),
+            "frames_used": int(ident.frames_used),
+            "linear_Nm_per_rad": np.asarray(ident.linear_Nm_per_rad).tolist(),
+        } | dict(seq.ekf_noise)
+        # Reusable in later runs: [prbm] compliance_file = "<run>/compliance.yaml".
+        ident.save(out / "compliance.yaml")
+    atomic_write_text(out / "config.toml", config.to_toml())
+    atomic_write_text(out / "results.csv", results_csv(seq.results, summary["estimators"]))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    if config.report:
+        write_run_report(out)  # report.html + plots, from the files just written
+    return summary

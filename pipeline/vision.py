@@ -1,0 +1,375 @@
+"""The vision chain, once: segmentation -> carving -> filtering -> fitting -> refinement.
+
+Every caller that turns a frame into a vision measurement goes through :class:`VisionChain`:
+``cathtrack run`` and ``batch`` (pipeline/run.py, pipeline/batch.py), ``serve``, the
+``validate`` protocols, ``replay`` where it re-runs the fit, and ``benchmarks/pipeline.py``.
+So what the benchmark times and what the validation measures is the chain that runs.
+
+The chain is built once per recording (or camera set) from the config; ``process(frame)``
+never raises on bad data: a frame it cannot use comes back ``status="dropped"`` with a reason.
+Its steps are public too (``segment``, ``carve``, ``filter``, ``fit``, ``refine``) for the
+protocols that perturb what flows between them (noise on the cloud, on the outline).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipeline.carving import Grid, carve
+from pipeline.centreline import CentrelineRefinement, refine_centreline
+from pipeline.config import Config, FittingConfig
+from pipeline.filtering import filter_cloud
+from pipeline.fitting import fit_links, linkfit_from_centreline, linkfit_from_joints, with_tip
+from pipeline.logger import Logger, NullLogger
+from pipeline.logger.mcap import as_logged_points
+from pipeline.segmentation import BackgroundModel, segment
+from pipeline.tip import TipRefinement, refine_tip
+from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
+
+
+class StageTimer:
+    """Per-stage wall time of one frame (benchmarks and summary.json; never asserted)."""
+
+    def __init__(self) -> None:
+        self.s: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.s[stage] = self.s.get(stage, 0.0) + time.perf_counter() - t0
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The fit after the silhouettes refined it, and what they gave (None: not refined)."""
+
+    fit: LinkFit
+    tip: TipRefinement | None = None
+    centreline: CentrelineRefinement | None = None
+    reasons: tuple[str, ...] = ()  # why a refinement was not made
+
+
+@dataclass(frozen=True)
+class VisionTrace:
+    """What flowed between the stages of one frame (the validation protocols read it)."""
+
+    silhouettes: Silhouettes | None
+    carved: Cloud
+    filtered: Cloud
+    fit: LinkFit  # the cloud's fit, before refinement
+    refinement: Refinement | None
+
+
+class _Dropped(ValueError):
+    """A frame the chain cannot use, with the reason that goes into results.csv."""
+
+
+@dataclass
+class VisionChain:
+    """The frame-independent stages of one camera set, built once from the config."""
+
+    config: Config
+    rig: object | None  # calibration.Rig; None for recordings that deliver clouds
+    cameras: Sequence[str]
+    catheter: Catheter
+    T_world_base: np.ndarray
+    background: BackgroundModel | None = None
+    grid: Grid = field(init=False)
+
+    def __post_init__(self) -> None:
+        c = self.config.carving
+        self.grid = Grid(np.array(c.lo_m), np.array(c.hi_m), c.voxel_m)
+        self.cameras = list(self.cameras)
+
+    @classmethod
+    def from_config(
+        cls,
+        config: Config,
+        rig,
+        catheter: Catheter,
+        T_world_base: np.ndarray,
+        background: BackgroundModel | None = None,
+        cameras: Sequence[str] | None = None,
+    ) -> VisionChain:
+        """A chain for a rig and catheter; ``background`` is required to segment images."""
+        names = list(cameras) if cameras is not None else list(getattr(rig, "cameras", {}) or [])
+        return cls(config, rig, names, catheter, np.asarray(T_world_base, float), background)
+
+    @classmethod
+    def from_recording(cls, rec, config: Config, *, background: bool = True) -> VisionChain:
+        """A chain for an opened recording: its rig, catheter, base pose and background model
+        (its background images, else learnt from its first frames; ``background=False`` for
+        callers that only fit clouds, such as replay)."""
+        bg = None
+        if background and getattr(rec, "rig", None) is not None:
+            bg = BackgroundModel.from_recording(rec, config.segmentation)
+        return cls(config, rec.rig, list(rec.cameras), rec.catheter, rec.T_world_base, bg)
+
+    # ------------------------------------------------------------------------- the steps
+
+    def segment(self, frame: Frame) -> Silhouettes:
+        """Silhouettes of the frame's images against the background (ValueError if empty)."""
+        if self.background is None:
+            raise ValueError("the chain has no background model: build it from a recording")
+        return segment(frame.images, self.background.for_frame(frame), self.config.segmentation)
+
+    def carve(self, masks: Mapping[str, np.ndarray]) -> Cloud:
+        """The visual hull of the masks by camera name on the config's grid."""
+        c = self.config.carving
+        return carve(
+            [masks[name] for name in self.cameras],
+            [self.rig.cameras[name] for name in self.cameras],
+            self.grid,
+            rule=c.rule,
+            outside=c.outside,
+            threads=c.threads or None,
+        )
+
+    def filter(self, cloud: Cloud) -> Cloud:
+        """Crop, components, ghosts and tube trimming; the result rounded to float32."""
+        filtered = filter_cloud(cloud, self.config.filtering, self.T_world_base, self.catheter)
+        # The fitter sees the cloud as the MCAP stores it (float32), so replay gives the same
+        # numbers: the fitter is sensitive to the last bit of its input.
+        return replace(filtered, points_world=as_logged_points(filtered.points_world))
+
+    def fit(self, cloud: Cloud, fitting: FittingConfig | None = None) -> LinkFit:
+        """The rigid-link fit of a (filtered) cloud (thesis §2.4)."""
+        return fit_links(cloud, fitting or self.config.fitting, self.T_world_base, self.catheter)
+
+    def fit_centreline(
+        self, centreline_world: np.ndarray, fitting: FittingConfig | None = None
+    ) -> LinkFit:
+        """The chain placed on a centreline (N, 3) m, as after a centreline refinement."""
+        return linkfit_from_centreline(
+            centreline_world, fitting or self.config.fitting, self.T_world_base
+        )
+
+    def with_tip(self, fit: LinkFit, tip_world: np.ndarray) -> LinkFit:
+        """The fit with its tip replaced by a refined one (3,) m (the silhouettes' magnet)."""
+        return with_tip(fit, tip_world, self.T_world_base)
+
+    def refine(
+        self,
+        fit: LinkFit,
+        masks: Mapping[str, np.ndarray],
+        fitting: FittingConfig | None = None,
+        timer: StageTimer | None = None,
+    ) -> Refinement:
+        """The fit refined from the silhouettes as ``[fitting] refine_tip`` and
+        ``refine_centreline`` ask: the magnet's pose (pipeline/tip.py), then the body's
+        centreline joined to it (pipeline/centreline.py), then the chain placed on it.
+
+        The carved cloud is limited by its voxels and the two-view phantom, the silhouettes by
+        a pixel (~0.07 mm). What the silhouettes do not support keeps the carved fit and says
+        why in ``reasons``; never raises on it.
+        """
+        fc = fitting or self.config.fitting
+        timer = timer or StageTimer()
+        cameras, cat = self.rig.cameras, self.catheter
+        tip = cl = None
+        tip_error = cl_error = None
+        if fc.refine_tip and cat.magnet_length_m > 0 and cat.magnet_radius_m > 0:
+            try:
+                with timer("tip"):
+                    tip = refine_tip(fit, masks, cameras, cat)
+            except ValueError as e:
+                tip_error = f"tip not refined: {e}"
+        refined = fit
+        if fc.refine_centreline and fit.centerline_world is not None:
+            try:
+                with timer("centreline"):
+                    if tip_error is not None:
+                        # the carved fit's magnet can start the outline fit too far off (its
+                        # axis is the body's end tangent, which the phantom bends), and another
+                        # part of the body may cross the magnet's outline: refine the body
+                        # first, restart the magnet from its end, off the body's image
+                        cl = refine_centreline(fit.centerline_world, masks, cameras, cat)
+                        try:
+                            tip, tip_error = _tip_off_the_body(masks, cameras, cat, cl), None
+                        except ValueError as e:
+                            tip_error += f"; nor off the body: {e}"
+                    start = fit.centerline_world if cl is None else cl.centerline_world
+                    magnet = None if tip is None else (tip.tip_world, tip.direction_world)
+                    cl = refine_centreline(start, masks, cameras, cat, magnet=magnet)
+                    refined = self.fit_centreline(cl.centerline_world, fc)
+            except ValueError as e:
+                cl, cl_error = None, f"centreline not refined: {e}"
+        if cl is None and tip is not None:
+            refined = self.with_tip(fit, tip.tip_world)
+        reasons = tuple(r for r in (tip_error, cl_error) if r is not None)
+        return Refinement(refined, tip, cl, reasons)
+
+    # ------------------------------------------------------------------------- one frame
+
+    def process(
+        self, frame: Frame, logger: Logger | None = None, *, keep_images: bool = False
+    ) -> VisionOutput:
+        """One frame through every step; a frame the chain cannot use comes back dropped
+        with its reason (never raises on bad data). ``keep_images``: the output carries the
+        frame's images and masks (``previews``) for a logger elsewhere."""
+        return self.trace(frame, logger, keep_images=keep_images)[0]
+
+    def trace(
+        self, frame: Frame, logger: Logger | None = None, *, keep_images: bool = False
+    ) -> tuple[VisionOutput, VisionTrace | None]:
+        """:meth:`process` and what flowed between the steps (None for a dropped frame)."""
+        log = logger or NullLogger()
+        timer = StageTimer()
+        try:
+            _check_inputs(frame)
+            sil, carved = self._step_cloud(frame, log, timer)
+            with timer("filtering"):
+                filtered = self.filter(carved)
+            log.points("/filter/points", frame.t_ns, filtered.points_world)
+            with timer("fitting"):
+                fit = self.fit(filtered)
+            ref = None if sil is None else self.refine(fit, sil.masks, timer=timer)
+        except ValueError as e:  # stages raise ValueError on data they cannot use
+            reason = str(e) if isinstance(e, _Dropped) else f"frame {frame.index}: {e}"
+            if not isinstance(e, _Dropped):
+                log.log(frame.t_ns, "warning", f"frame {frame.index} dropped: {e}")
+            return dropped_output(frame, reason, timer.s), None
+        for why in () if ref is None else ref.reasons:
+            log.log(frame.t_ns, "warning", f"frame {frame.index}: {why}")
+        out = _output(frame, sil, carved, filtered, fit if ref is None else ref.fit, ref, timer)
+        if keep_images and sil is not None:
+            previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
+            out = replace(out, previews=previews)
+        return out, VisionTrace(sil, carved, filtered, fit, ref)
+
+    def _step_cloud(self, frame: Frame, log: Logger, timer: StageTimer):
+        """(silhouettes or None, carved cloud): carved from the images, or the cloud a
+        recording delivers (the BigMag tracker CSV)."""
+        if frame.cloud_world is not None:
+            cloud = Cloud(np.asarray(frame.cloud_world, dtype=np.float64), self.grid.voxel_m)
+            log.points("/carving/points", frame.t_ns, cloud.points_world)
+            return None, cloud
+        with timer("segmentation"):
+            sil = self.segment(frame)
+        self.log_images(frame, sil, log)
+        with timer("carving"):
+            cloud = self.carve(sil.masks)
+        log.points("/carving/points", frame.t_ns, cloud.points_world)
+        return sil, cloud
+
+    def log_images(self, frame: Frame, sil: Silhouettes | None, logger: Logger) -> None:
+        """The frame's images and masks, if the logger wants this frame's (every
+        ``image_every``-th: images are heavy). ``sil`` None segments the frame here (a pass
+        that did not keep its masks); a frame that cannot be segmented is skipped."""
+        if frame.status != "ok" or not frame.images:
+            return
+        if not logger.wants_image(frame.t_ns, frame.index):
+            return
+        if sil is None:
+            try:
+                sil = self.segment(frame)
+            except ValueError:
+                return
+        for cam, image in frame.images.items():
+            logger.image(frame.t_ns, cam, image, kind="image", frame_index=frame.index)
+            logger.image(frame.t_ns, cam, sil.masks[cam], kind="mask", frame_index=frame.index)
+
+
+def _check_inputs(frame: Frame) -> None:
+    """Raise _Dropped for a frame the reader could not load or whose field is not finite."""
+    if frame.status != "ok":
+        raise _Dropped(frame.reason)
+    if not np.all(np.isfinite(frame.field_world_T)):
+        raise _Dropped(f"frame {frame.index}: non-finite field {frame.field_world_T}")
+    force = gradient_force(frame)
+    if force is not None and not np.all(np.isfinite(force)):
+        raise _Dropped(f"frame {frame.index}: non-finite gradient force {force}")
+
+
+def gradient_force(frame: Frame) -> np.ndarray | None:
+    """The frame's gradient force (3,) N from its extra columns F_x, F_y, F_z, if it has them."""
+    keys = ("F_x", "F_y", "F_z")
+    if all(k in frame.extra for k in keys):
+        return np.array([frame.extra[k] for k in keys], dtype=np.float64)
+    return None
+
+
+def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> VisionOutput:
+    """The VisionOutput of a frame the chain could not use."""
+    return VisionOutput(
+        index=frame.index,
+        t_ns=frame.t_ns,
+        status="dropped",
+        reason=reason,
+        field_world_T=np.asarray(frame.field_world_T, dtype=np.float64),
+        truth_tip_world=None if frame.truth is None else frame.truth.tip_world,
+        timings_s=dict(timings_s or {}),
+    )
+
+
+def _output(frame, sil, carved, filtered, fit, ref, timer) -> VisionOutput:
+    metrics = {
+        "n_carved": float(len(carved)),
+        "n_filtered": float(len(filtered)),
+        "fit_residual_rms_m": fit.residual_rms_m,
+    }
+    if sil is not None:
+        metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
+    tip = None if ref is None else ref.tip
+    cl = None if ref is None else ref.centreline
+    if tip is not None:
+        metrics["tip_refine_rms_px"] = float(max(tip.rms_px.values()))
+        metrics["tip_refine_shift_mm"] = float(tip.shift_m * 1e3)
+    if cl is not None:
+        metrics["centreline_refine_rms_px"] = float(max(cl.rms_px.values()))
+        metrics["centreline_refine_shift_mm"] = float(cl.shift_rms_m * 1e3)
+    return VisionOutput(
+        index=frame.index,
+        t_ns=frame.t_ns,
+        status="ok",
+        reason="",
+        field_world_T=np.asarray(frame.field_world_T, dtype=np.float64),
+        gradient_force_world_N=gradient_force(frame),
+        fit=fit,
+        cloud_world=filtered.points_world.astype(np.float32),
+        tip_refined_world=None if tip is None else np.asarray(tip.tip_world, dtype=np.float64),
+        centerline_refined_world=None if cl is None else cl.centerline_world,
+        truth_tip_world=None if frame.truth is None else frame.truth.tip_world,
+        truth_centerline_world=None if frame.truth is None else frame.truth.centerline_world,
+        references=dict(frame.references),
+        timings_s=dict(timer.s),
+        metrics=metrics,
+    )
+
+
+def _tip_off_the_body(masks, cameras, cat, cl: CentrelineRefinement) -> TipRefinement:
+    """The magnet's pose fitted from the refined body's end (the magnet continues its
+    tangent), without the outline points on the body's image (all but its last stretch, which
+    joins the magnet and is handled by pipeline/tip.py). Raises ValueError as refine_tip."""
+    C = cl.centerline_world
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    body = C[s <= s[-1] - cat.magnet_length_m - 2.0 * cat.magnet_radius_m]
+    end = C[s <= s[-1] - cat.magnet_length_m]
+    u = end[-1] - end[-3]
+    start = linkfit_from_joints(
+        np.stack([end[-1], end[-1] + cat.magnet_length_m * u / np.linalg.norm(u)])
+    )
+    # the misfit that marks a pose stuck on the wrong outline (0.6 px for clean masks) scales
+    # with the outline's own scatter, which the body's band measures
+    edge = max((v for v in cl.edge_noise_px.values() if np.isfinite(v)), default=0.3)
+    return refine_tip(
+        start, masks, cameras, cat, occluders_world=body, max_rms_px=max(0.6, 2.0 * edge)
+    )
+
+
+__all__ = [
+    "Refinement",
+    "StageTimer",
+    "VisionChain",
+    "VisionTrace",
+    "dropped_output",
+    "gradient_force",
+]
