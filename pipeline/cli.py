@@ -127,25 +127,30 @@ def identify_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="compliance YAML to write"),
     config: Path | None = typer.Option(None, "--config", "-c", help="config TOML (vision stages)"),
     links: int | None = typer.Option(
-        None, "--links", help="links of the chain (default: [fitting] n_links)"
+        None, "--links", min=1, help="links of the chain (default: [fitting] n_links)"
     ),
     cubic: bool = typer.Option(
-        True, "--cubic/--linear", help="cubic law (eq. 2.36) or linear (2.35)"
+        True, "--cubic/--linear", help="cubic law (eq. 2.36) or linear (2.35; what a run writes)"
     ),
     delay: str = typer.Option(
         "auto", "--delay", help="'auto' (cross-correlation) or a number of frames"
     ),
-    max_delay: int = typer.Option(60, "--max-delay", help="largest delay searched (frames)"),
-    bootstrap: int = typer.Option(200, "--bootstrap", help="bootstrap resamples for 95% intervals"),
+    max_delay: int | None = typer.Option(
+        None, "--max-delay", min=0, help="largest delay searched (frames; [prbm] max_delay_frames)"
+    ),
+    bootstrap: int | None = typer.Option(
+        None, "--bootstrap", min=0, help="bootstrap resamples for 95% intervals ([prbm] bootstrap)"
+    ),
     source: str = typer.Option(
         "vision",
         "--source",
         help="'vision': run the vision stages; 'truth': angles of the true centerline",
     ),
-    method: str = typer.Option(
-        "output",
+    method: str | None = typer.Option(
+        None,
         "--method",
-        help="'pinv': the thesis' equation-error fit; 'output': refined on the predicted angles",
+        help="'pinv': the thesis' equation-error fit; 'output': refined on the predicted angles "
+        "([prbm] identify_method)",
     ),
 ) -> None:
     """Identify joint stiffness per joint and axis from a recording (thesis eq. 2.35, 2.36).
@@ -153,84 +158,63 @@ def identify_cmd(
     Joint angles come from the vision stages (segmentation, carving, filtering, link fit) run
     once over the recording, or with --source truth from a synthetic recording's true centerline.
     The delay between commanded field and shape is estimated by cross-correlation and
-    compensated. Where the recording has truth, the physics stiffness (EI) and the true field
-    delay are printed beside the identified values.
+    compensated. The identification is a run's (pipeline.estimators.identify_from_vision): with
+    --linear and the same config, OUT equals the compliance.yaml of `cathtrack run`. Where the
+    recording has truth, the physics stiffness (EI) and the true field delay are printed beside
+    the identified values.
 
     Example: cathtrack identify recordings/helix --out runs/helix_C.yaml --links 3
     """
+    from dataclasses import replace
+
     import numpy as np
 
-    from pipeline.compliance import identify
     from pipeline.config import Config
-    from pipeline.estimators import gravity_of
+    from pipeline.estimators import identify_from_angles, identify_from_vision, smoothed_fits
     from pipeline.kinematics import theta_from_centerline
     from pipeline.prbm import Prbm
     from pipeline.recording import open_recording
 
+    if source not in ("vision", "truth"):
+        raise ValueError(f"--source must be 'vision' or 'truth', got {source!r}")
+    if delay != "auto" and not delay.isdigit():
+        raise ValueError(f"--delay must be 'auto' or a number of frames >= 0, got {delay!r}")
+    d = delay if delay == "auto" else int(delay)
     cfg = Config.load(config)
     rec = open_recording(recording, on_bad_frame="drop")
     n = links if links is not None else cfg.fitting.n_links
-    if not isinstance(n, int) or n < 1:
-        raise typer.BadParameter("give --links N (the configured n_links is not a fixed number)")
+    if not isinstance(n, int):
+        raise ValueError("give --links N (the configured [fitting] n_links is not a fixed number)")
     F = len(rec)
     has_truth = bool(getattr(rec, "has_truth", False))
     T = rec.T_world_base
-    g = gravity_of(rec)
-    theta = np.full((F, n, 2), np.nan)
-    grad = None
+    fields = np.asarray(rec.fields_world_T, dtype=np.float64)
+    search = dict(delay=d, max_delay=max_delay, bootstrap=bootstrap, method=method)
     if source == "truth":
         if not has_truth:
-            raise typer.BadParameter(f"{recording}: no truth.npz; use --source vision")
+            raise ValueError(f"{recording}: no truth.npz; use --source vision")
         truth = rec.truth_arrays()
-        for f in range(F):
-            theta[f] = theta_from_centerline(truth["centerline"][f], n, T)
-        fields = np.asarray(rec.fields_world_T, dtype=np.float64)
-    elif source == "vision":
-        from pipeline.estimators import vision_chain_angles
+        theta = np.stack([theta_from_centerline(truth["centerline"][f], n, T) for f in range(F)])
+        model = identify_from_angles(rec, theta, fields, None, cfg, cubic, **search)
+    else:
         from pipeline.run import vision_frames
 
         vision = vision_frames(recording, range(F), cfg)
-        fields = np.stack([v.field_world_T for v in vision])
-        if any(v.gradient_force_world_N is not None for v in vision):
-            grad = np.stack(
-                [
-                    np.zeros(3) if v.gradient_force_world_N is None else v.gradient_force_world_N
-                    for v in vision
-                ]
-            )
-        # The PRBM chain has n links of L/n: the fit's dense centreline is resampled into it.
-        fits = [v.fit if v.status == "ok" else None for v in vision]
-        theta = vision_chain_angles(fits, rec.catheter, n, T)
-        typer.echo(f"vision: {int(np.isfinite(theta[:, 0, 0]).sum())} of {F} frames fitted")
-    else:
-        raise typer.BadParameter(f"--source must be 'vision' or 'truth', got {source!r}")
-    chain = Prbm.from_catheter(rec.catheter, n, placement="start")  # the fitter's chain
-    d = delay if delay == "auto" else int(delay)
-    model = identify(
-        chain,
-        theta,
-        fields,
-        g,
-        T,
-        grad,
-        cubic=cubic,
-        delay=d,
-        max_delay=max_delay,
-        bootstrap=bootstrap,
-        method=method,
-    )
+        fits = smoothed_fits(vision, cfg, T)  # as a run's estimators take them
+        typer.echo(f"vision: {sum(f is not None for f in fits)} of {F} frames fitted")
+        fields = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
+        model = identify_from_vision(rec, vision, fits, cfg, cubic, n_links=n, **search)
     meta = dict(model.meta)
     meta.update({"recording": str(recording), "source": source, "frames": F})
-    physics = chain.stiffness.linear_Nm_per_rad
+    physics = Prbm.from_catheter(rec.catheter, n, placement="start").stiffness.linear_Nm_per_rad
     meta["physics_stiffness_linear_Nm_per_rad"] = physics.tolist()
     if has_truth:
         # The true lag of the field acting on the magnet behind the commanded one.
         from pipeline.compliance import estimate_delay
 
         acting = rec.truth_arrays()["field_acting"]
-        meta["true_field_delay_frames"] = int(estimate_delay(fields, acting, max_delay))
-    from dataclasses import replace
-
+        longest = cfg.prbm.max_delay_frames if max_delay is None else max_delay
+        meta["true_field_delay_frames"] = int(estimate_delay(fields, acting, longest))
     model = replace(model, meta=meta)
     model.save(out)
     typer.echo(f"{model.model} stiffness of {n} joints from {model.frames_used} frames ({source})")

@@ -156,6 +156,19 @@ def vision_chain_angles(
     return theta
 
 
+def smoothed_fits(vision: Sequence, config: Config, T_world_base) -> list[LinkFit | None]:
+    """The fits the estimators and the identification take: each ``ok`` frame's fit, averaged
+    over ``[fitting] moving_average`` frames (causal or centred); None where vision failed."""
+    fits = [v.fit if v.status == "ok" else None for v in vision]
+    f = config.fitting
+    if f.moving_average <= 1:
+        return fits
+    # A filter over the sequence of fits (it lives with the fitter, but runs here, in pass 2).
+    from pipeline.fitting import JointMovingAverage
+
+    return JointMovingAverage(f.moving_average, f.moving_average_mode, T_world_base).filter(fits)
+
+
 def identify_from_vision(
     rec,
     vision: Sequence,
@@ -165,20 +178,27 @@ def identify_from_vision(
     *,
     n_links: int | None = None,
     delay: int | str = "auto",
+    max_delay: int | None = None,
     bootstrap: int | None = None,
+    method: str | None = None,
 ) -> ComplianceModel:
     """Thesis eq. 2.35 (2.36 with ``cubic``) on a recording's vision angles and commanded fields.
 
-    Frames without vision are left out of the fit; the delay between field and shape is
-    estimated by cross-correlation (``delay="auto"``) and compensated (thesis §3.4.1).
+    What a run identifies (``fits``: :func:`smoothed_fits`) and what ``cathtrack identify``
+    writes. Frames without vision are left out of the fit; the delay between field and shape
+    is estimated by cross-correlation (``delay="auto"``) and compensated (thesis §3.4.1).
+    ``n_links``, ``max_delay``, ``bootstrap``, ``method``: None takes the config's.
     """
     n = n_links if n_links is not None else config.fitting.n_links
-    if not isinstance(n, int):
-        raise ValueError("identification needs a fixed number of links ([fitting] n_links)")
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(
+            f"identification needs a fixed number of links ([fitting] n_links or --links), got {n!r}"
+        )
     n_ok = sum(f is not None for f in fits)
     if n_ok < config.prbm.identify_min_frames:
         raise ValueError(
-            f"only {n_ok} frames with vision; identification needs {config.prbm.identify_min_frames}"
+            f"too few frames: {n_ok} with vision, identification needs "
+            f"{config.prbm.identify_min_frames} ([prbm] identify_min_frames)"
         )
     theta = vision_chain_angles(fits, rec.catheter, n, rec.T_world_base)
     B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
@@ -190,19 +210,56 @@ def identify_from_vision(
                 for v in vision
             ]
         )
+    return identify_from_angles(
+        rec,
+        theta,
+        B,
+        grad,
+        config,
+        cubic,
+        delay=delay,
+        max_delay=max_delay,
+        bootstrap=bootstrap,
+        method=method,
+    )
+
+
+def identify_from_angles(
+    rec,
+    theta: np.ndarray,
+    fields_world_T: np.ndarray,
+    gradient_forces_world_N: np.ndarray | None,
+    config: Config,
+    cubic: bool,
+    *,
+    delay: int | str = "auto",
+    max_delay: int | None = None,
+    bootstrap: int | None = None,
+    method: str | None = None,
+) -> ComplianceModel:
+    """The identification of the PRBM chain of ``theta``'s (F, n, 2) links of L/n on the
+    recording's catheter, gravity and base pose (:func:`pipeline.compliance.identify`), with the
+    config's search and the recording's frame rate (which turns the delay into seconds).
+
+    ``max_delay`` (default ``[prbm] max_delay_frames``) is capped at a third of the frames,
+    so that the delay search keeps most of a short recording's pairs.
+    """
+    p = config.prbm
+    n = int(np.asarray(theta).shape[1])
     chain = Prbm.from_catheter(rec.catheter, n, placement="start")  # the vision chain
+    longest = p.max_delay_frames if max_delay is None else int(max_delay)
     model = identify(
         chain,
         theta,
-        B,
+        fields_world_T,
         gravity_of(rec),
         rec.T_world_base,
-        grad,
+        gradient_forces_world_N,
         cubic=cubic,
         delay=delay,
-        max_delay=min(config.prbm.max_delay_frames, max(1, len(vision) // 3)),
-        bootstrap=config.prbm.bootstrap if bootstrap is None else bootstrap,
-        method=config.prbm.identify_method,
+        max_delay=min(longest, max(1, len(theta) // 3)),
+        bootstrap=p.bootstrap if bootstrap is None else int(bootstrap),
+        method=p.identify_method if method is None else method,
     )
     # The delay is counted in this recording's frames: keep its rate to turn it into seconds.
     return replace(model, meta={**model.meta, "frame_rate_hz": float(rec.frame_rate_hz)})

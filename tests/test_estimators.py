@@ -5,11 +5,16 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
 
+from pipeline.cli import app
 from pipeline.estimators import tip_noise_m, vision_noise_rad
 from pipeline.fitting import T_WORLD_BASE_DEFAULT
 from pipeline.prbm import Prbm
 from pipeline.simulate.catheter import bigmag_catheter
+from pipeline.simulate.scenarios import simulate
 
 
 def _recording(n_frames: int = 300):
@@ -53,3 +58,53 @@ def test_without_refined_tips_there_is_no_tip_noise():
     fits = [SimpleNamespace(centerline_world=None, theta=th) for th in theta]
     noise, kin = tip_noise_m(rec, vision, fits, model, delay=0)
     assert np.isnan(noise) and np.isnan(kin)
+
+
+# ------------------------------------------------- identify and run: one identification
+
+
+@pytest.fixture(scope="module")
+def helix(tmp_path_factory):
+    """50 frames at 5 Hz (every 2nd of a 10 Hz helix): the field sweeps enough, for longer
+    than its ~2 s delay, for every joint axis to be identifiable; the rate is not the
+    simulator's 10 Hz, so a delay converted at the wrong rate shows."""
+    rec = tmp_path_factory.mktemp("helix") / "helix"
+    simulate("helix", rec, frames=100, every=2, seed=5, workers=1, progress=False)
+    return rec
+
+
+def test_identify_writes_the_compliance_a_run_writes(helix, tmp_path):
+    """`cathtrack identify` and `cathtrack run` identify through one function: the same
+    stiffness, delay and frame rate (which turns the delay into seconds) in both files;
+    identify adds only provenance (recording, source, truth) to the meta."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('report = false\n[prbm]\nestimators = ["prbm_identified"]\n')
+    run = CliRunner().invoke(
+        app, ["run", str(helix), "--out", str(tmp_path / "run"), "-c", str(cfg), "--no-mcap", "-q"]
+    )
+    assert run.exit_code == 0, run.output
+    out = tmp_path / "identified.yaml"
+    ident = CliRunner().invoke(
+        app, ["identify", str(helix), "--out", str(out), "-c", str(cfg), "--linear"]
+    )
+    assert ident.exit_code == 0, ident.output
+    from_run = yaml.safe_load((tmp_path / "run" / "compliance.yaml").read_text())
+    from_identify = yaml.safe_load(out.read_text())
+    assert from_run["meta"]["frame_rate_hz"] == pytest.approx(5.0)
+    for key, value in from_run.items():
+        if key != "meta":
+            assert from_identify[key] == value, key
+    for key, value in from_run["meta"].items():
+        if key != "created":
+            assert from_identify["meta"][key] == value, key
+
+
+def test_identify_from_the_true_centreline_keeps_the_frame_rate(helix, tmp_path):
+    """--source truth goes through the same identification: the recording's rate is kept."""
+    out = tmp_path / "truth.yaml"
+    res = CliRunner().invoke(
+        app, ["identify", str(helix), "--out", str(out), "--source", "truth", "--links", "3"]
+    )
+    assert res.exit_code == 0, res.output
+    meta = yaml.safe_load(out.read_text())["meta"]
+    assert meta["frame_rate_hz"] == pytest.approx(5.0) and meta["source"] == "truth"
