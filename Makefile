@@ -6,7 +6,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.cathtrack-installed
-DEBIAN_LIBS := libusb-1.0-0 libgomp1
+DEBIAN_LIBS := libusb-1.0-0 libgomp1 \
+	gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools libgirepository1.0-dev libcairo2-dev pkg-config
 BUILD_INPUTS := pyproject.toml CMakeLists.txt $(shell find cpp -name '*.cpp' -o -name '*.hpp' -o -name 'CMakeLists.txt' 2>/dev/null)
 DEMO_OUT ?= runs/demo
 
@@ -56,7 +57,10 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python $(BUILD_INPUTS) | system-deps
 	$(BIN)/python -m pip install -q "scikit-build-core>=0.10" "pybind11>=2.12" "cmeel-eigen>=3.4" cmeel
-	$(BIN)/python -m pip install -q --no-build-isolation -e ".[test,dev]"
+	# the live extra's PyGObject builds with its own (isolated) build tools, before the
+	# editable install below turns build isolation off
+	$(BIN)/python -m pip install -q "PyGObject>=3.42,<3.51"
+	$(BIN)/python -m pip install -q --no-build-isolation -e ".[test,dev,live]"
 	touch $(STAMP)
 
 clean:
