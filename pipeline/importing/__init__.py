@@ -9,7 +9,7 @@ when complete). The steps, each in its own module:
    8/16-bit;
 2. :mod:`.pairing`: the cameras paired by time (mutual nearest neighbours within a
    tolerance); unpaired frames are reported, never paired wrongly;
-3. :mod:`.field`: the field log interpolated to each pair's time, NaN where the log does not
+3. :mod:`.fieldlog`: the field log interpolated to each pair's time, NaN where the log does not
    cover it (the run then tracks that frame by vision alone).
 
 :func:`plan_import` does steps 1-3 without decoding any image (``--dry-run`` prints it);
@@ -30,14 +30,15 @@ from __future__ import annotations
 import datetime as _dt
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from calibration import Rig
-from pipeline.importing.field import FieldLog, read_field_log
+from pipeline.importing.fieldlog import FieldLog, read_field_log
 from pipeline.importing.pairing import Pairing, pair_frames
 from pipeline.importing.sources import (
     BAYER_CODES,
@@ -65,7 +66,7 @@ __all__ = [
 ]
 
 NAN_FIELD_NOTE = (
-    "B_x, B_y, B_z are NaN (written 'nan') where the field log does not cover a frame "
+    "B_x, B_y, B_z are NaN (empty in frames.csv) where the field log does not cover a frame "
     "(before it starts, after it ends, in a gap longer than max_gap_s): vision only there"
 )
 
@@ -77,11 +78,11 @@ class ImportOptions:
     out: Path
     rig: Path
     catheter: Path
-    videos: Mapping[str, str] = field(default_factory=dict)  # camera -> video file
-    images: Mapping[str, str] = field(default_factory=dict)  # camera -> glob
-    times: Mapping[str, str] = field(default_factory=dict)  # camera -> CSV (file,t)
-    bayer: Mapping[str, str] = field(default_factory=dict)  # camera -> RG/BG/GR/GB
-    backgrounds: Mapping[str, str] = field(default_factory=dict)  # camera -> image/video
+    videos: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> video file
+    images: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> glob
+    times: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> CSV (file,t)
+    bayer: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> RG/BG/GR/GB
+    backgrounds: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> image/video
     fps: float | None = None
     name_pattern: str | None = None
     image_time_unit: str | None = None  # default: time_unit

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.importing.field import read_table, time_unit_ns, to_ns
+from pipeline.importing.fieldlog import read_table, time_unit_ns, to_ns
 
 VIDEO_CLOCKS = ("first-frame", "container", "creation-time")
 # Bayer patterns named as GenICam does (BayerRG8: the first row starts R, G; 2x2 tile RGGB).
