@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -17,7 +16,7 @@ from typer.testing import CliRunner
 
 from calibration import Rig
 from pipeline.cli import app
-from pipeline.importing import ImportOptions, describe_plan, plan_import, run_import
+from pipeline.importing import ImportOptions, describe_plan, run_import
 from pipeline.importing.fieldlog import read_field_log
 from pipeline.importing.pairing import pair_frames
 from pipeline.recording import open_recording
@@ -221,7 +220,7 @@ def test_16bit_tiff_sequence_with_times_csv_in_ms(small_rig, tmp_path):
     t_ms = [0.0, 33.3, 66.7, 100.0]
     _write_seq(tmp_path / "seq", "top", top, "tiff", t_ms)
     _write_seq(tmp_path / "seq", "side", side, "tif", [t + 0.4 for t in t_ms])
-    path, plan = run_import(
+    path, _ = run_import(
         ImportOptions(
             out=tmp_path / "rec",
             rig=small_rig,
@@ -450,7 +449,7 @@ def test_odd_field_csv_columns_units_offset(tmp_path):
         log.B_T, [[0.010, -0.005, 0.030], [0.012, -0.004, 0.032], [0.016, -0.002, 0.036]]
     )
     assert log.skipped_rows == [5]
-    B, F, why = log.at(
+    B, _, why = log.at(
         np.array([10_000_000, 30_000_000, 60_000_000, -1, 61_000_000]), max_gap_ns=30_000_000
     )
     np.testing.assert_allclose(B[0], [0.011, -0.0045, 0.031])
@@ -467,7 +466,7 @@ def test_odd_field_csv_columns_units_offset(tmp_path):
     with pytest.raises(ValueError, match=r"bad.csv:2: column 2 \(by\) is not a number"):
         read_field_log(q, "0,1,2,3")
     q.write_text("0,1,2,3\n0,1,2,3\n")
-    with pytest.raises(ValueError, match="bad.csv:2: the time does not increase"):
+    with pytest.raises(ValueError, match=r"bad\.csv:2: the time does not increase"):
         read_field_log(q, "0,1,2,3")
 
 

@@ -27,10 +27,10 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import math
 from collections.abc import Mapping
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,7 +82,9 @@ class ImportOptions:
     images: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> glob
     times: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> CSV (file,t)
     bayer: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> RG/BG/GR/GB
-    backgrounds: Mapping[str, str] = dataclasses.field(default_factory=dict)  # camera -> image/video
+    backgrounds: Mapping[str, str] = dataclasses.field(
+        default_factory=dict
+    )  # camera -> image/video
     fps: float | None = None
     name_pattern: str | None = None
     image_time_unit: str | None = None  # default: time_unit
