@@ -393,6 +393,7 @@ def _summary(counts, queue_, pairer, source, recorder, field_input, wall_s, inte
         "pairs_vision_dropped": counts.processed - counts.tracked,
         "dropped_behind": behind,
         "dropped_behind_fraction": behind / acquired if acquired else 0.0,
+        "dropped_behind_frames": list(queue_.dropped_items),  # the last 1024
         "left_in_queue": max(0, acquired - counts.processed - behind),
         "queue_size": live.queue_size,
         "unpaired": dict(pairer.unpaired),

@@ -1,0 +1,56 @@
+"""The tip message of a dropped frame, and the publisher's bind checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import zmq
+
+from pipeline.live.publish import TIP_KEYS, TIP_TOPIC, TipPublisher, tip_message
+from pipeline.types import VisionOutput
+
+
+def _dropped() -> VisionOutput:
+    return VisionOutput(
+        index=3, t_ns=10, status="dropped", reason="frame 3: empty silhouette in 'top'",
+        field_world_T=np.zeros(3),
+    )  # fmt: skip
+
+
+def test_a_dropped_frame_is_published_with_its_reason_and_nulls():
+    m = tip_message(_dropped(), frame=3, t_acquired_ns=10, field_world_T=None, field_age_ns=None)
+    assert tuple(m) == TIP_KEYS
+    assert m["status"] == "dropped" and m["quality"] == "dropped"
+    assert m["reason"] == "frame 3: empty silhouette in 'top'"
+    for k in ("tip_world_m", "direction_world", "theta_rad", "joints_world_m", "tip_cov_m2"):
+        assert m[k] is None
+    assert m["field_world_T"] is None and m["field_age_ns"] is None
+
+
+def test_publisher_sends_json_a_real_subscriber_decodes():
+    pub = TipPublisher("tcp://127.0.0.1:0")
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, TIP_TOPIC)
+    sub.connect(pub.endpoint)
+    try:
+        msg = tip_message(
+            _dropped(), frame=3, t_acquired_ns=10, field_world_T=np.array([0.0, 0.01, 0.0]),
+            field_age_ns=5,
+        )  # fmt: skip
+        for _ in range(100):  # PUB drops until the SUB's connection is up
+            t_pub = pub.send(dict(msg))
+            if sub.poll(50):
+                break
+        topic, data = sub.recv_multipart()
+        got = json.loads(data)
+        assert topic == TIP_TOPIC and got["frame"] == 3 and 0 < got["t_published_ns"] <= t_pub
+        assert got["field_world_T"] == [0.0, 0.01, 0.0] and got["field_age_ns"] == 5
+    finally:
+        sub.close(0)
+        ctx.term()
+        pub.close()
+    with pytest.raises(ValueError, match="expected tcp://"):
+        TipPublisher("127.0.0.1:5555")
