@@ -857,6 +857,9 @@ def import_cmd(
         None, "--pair-tolerance", help="s between paired frames (default: half a frame period)"
     ),
     name: str | None = typer.Option(None, "--name", help="recording name (default: OUT's name)"),
+    image_format: str | None = typer.Option(
+        None, "--format", help="image storage of the recording: png or mcap (default: the writer's)"
+    ),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="print what would be imported, write nothing"
     ),
@@ -913,6 +916,7 @@ def import_cmd(
         pair_tolerance_s=pair_tolerance,
         name=name,
         overwrite=overwrite,
+        image_format=image_format,
     )
     if out.exists() and not overwrite and not dry_run:
         raise ValueError(f"{out} exists (replace it with --overwrite)")

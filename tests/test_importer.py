@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -16,9 +17,10 @@ from typer.testing import CliRunner
 
 from calibration import Rig
 from pipeline.cli import app
-from pipeline.importing import ImportOptions, describe_plan, run_import
+from pipeline.importing import ImportOptions, describe_plan, plan_import, run_import
 from pipeline.importing.fieldlog import read_field_log
 from pipeline.importing.pairing import pair_frames
+from pipeline.importing.sources import VideoCamera
 from pipeline.recording import open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,14 +85,14 @@ def _field_csv(path: Path, t_s, B_T, header=("t", "bx", "by", "bz"), scale=1.0, 
 
 
 def _imported(path: Path):
-    """(frames.csv arrays, images by (frame, camera), recording.yaml) read from the folder."""
-    rec = open_recording(path, on_bad_frame="drop")
+    """The imported recording as the run reads it, and its images by (frame, camera)."""
+    rec = open_recording(path)
     images = {}
     for i in range(len(rec)):
+        fr = rec.frame(i)
+        assert fr.status == "ok", fr.reason  # a frame without a field keeps its images
         for cam in rec.cameras:
-            images[int(rec.frame_numbers[i]), cam] = cv2.imread(
-                str(rec.image_path(i, cam)), cv2.IMREAD_UNCHANGED
-            )
+            images[fr.index, cam] = fr.images[cam]
     return rec, images
 
 
@@ -209,6 +211,87 @@ def test_ffv1_16bit_video_kept_16bit(small_rig, tmp_path):
         np.testing.assert_array_equal(images[k, "top"], top[k])
         np.testing.assert_array_equal(images[k, "side"], side[k])
     assert plan.field_log is None and all(r is not None for r in plan.field_reasons)
+
+
+def test_h264_with_b_frames_in_presentation_order(small_rig, tmp_path):
+    """B-frames store frames out of order (pts != dts): each imported frame must be the one
+    shown at its time, as OpenCV's own FFmpeg shows it (within its BGR-to-grey rounding)."""
+    base = np.random.default_rng(14).integers(0, 200, (H, W)).astype(np.uint8)
+    frames = [np.roll(base, 3 * k, axis=1) for k in range(12)]  # each frame distinct
+    opts = {"crf": "18", "preset": "medium", "bf": "3"}
+    _encode(tmp_path / "top.mp4", frames, "libx264", "yuv420p", opts)
+    with av.open(str(tmp_path / "top.mp4")) as c:
+        assert any(p.pts != p.dts for p in c.demux(video=0) if p.size)  # there are B-frames
+    _encode(tmp_path / "side.mkv", frames, "ffv1", "gray")
+    path, _ = run_import(
+        ImportOptions(
+            out=tmp_path / "rec",
+            rig=small_rig,
+            catheter=SAMPLE,
+            videos={"top": str(tmp_path / "top.mp4"), "side": str(tmp_path / "side.mkv")},
+        )
+    )
+    _, images = _imported(path)
+    cap = cv2.VideoCapture(str(tmp_path / "top.mp4"))
+    for k in range(12):
+        ok, bgr = cap.read()
+        assert ok
+        grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(int)
+        assert np.max(np.abs(images[k, "top"].astype(int) - grey)) <= 1
+        errs = [np.mean(np.abs(images[k, "top"].astype(float) - f)) for f in frames]
+        assert int(np.argmin(errs)) == k
+        np.testing.assert_array_equal(images[k, "side"], frames[k])
+
+
+def test_video_clocks_container_and_creation_time(small_rig, tmp_path):
+    """--video-clock container keeps a stream's own start (pts from 2.5 s); creation-time
+    puts two cameras started 1 s apart on one clock, so frame k of the later camera pairs
+    with frame k + 10 of the earlier one (at 10 frames/s)."""
+    frames = _noise_images(20, 15)
+    with av.open(str(tmp_path / "late.mkv"), "w") as c:
+        s = c.add_stream("ffv1", rate=10)
+        s.width, s.height, s.pix_fmt = W, H, "gray"
+        for k, img in enumerate(frames[:3]):
+            fr = av.VideoFrame.from_ndarray(img, format="gray")
+            fr.pts, fr.time_base = 25 + k, Fraction(1, 10)
+            for p in s.encode(fr):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    v = VideoCamera("top", tmp_path / "late.mkv", "container")
+    np.testing.assert_array_equal(v.times_ns, [2_500_000_000, 2_600_000_000, 2_700_000_000])
+    v = VideoCamera("top", tmp_path / "late.mkv")
+    np.testing.assert_array_equal(v.times_ns, [0, 100_000_000, 200_000_000])
+    for cam, start, created in (("top", 0, "10:00:00"), ("side", 10, "10:00:01")):
+        # top films frames 0-19 from 10:00:00, side frames 10-19 from 10:00:01
+        with av.open(str(tmp_path / f"{cam}.mp4"), "w") as c:
+            c.metadata["creation_time"] = f"2024-05-01T{created}.000000Z"
+            s = c.add_stream("libx264", rate=10)
+            s.width, s.height, s.pix_fmt = W, H, "yuvj444p"
+            s.options = {"qp": "0", "preset": "ultrafast"}
+            s.codec_context.color_range = 2
+            for img in frames[start:]:
+                fr = av.VideoFrame.from_ndarray(img, format="gray")
+                fr.color_range = 2
+                for p in s.encode(fr.reformat(format="yuvj444p")):
+                    c.mux(p)
+            for p in s.encode():
+                c.mux(p)
+    videos = {c: str(tmp_path / f"{c}.mp4") for c in ("top", "side")}
+    opts = ImportOptions(out=tmp_path / "rec", rig=small_rig, catheter=SAMPLE, videos=videos)
+    plan = plan_import(opts)  # 0 s at each first frame: top k with side k, 1 s apart
+    assert plan.pairing.indices["top"].tolist() == list(range(10))
+    opts.video_clock = "creation-time"
+    path, plan = run_import(opts)
+    assert plan.cameras["top"].times_ns[0] == 1_714_557_600 * 10**9  # 2024-05-01 10:00 UTC
+    assert plan.pairing.indices["top"].tolist() == list(range(10, 20))
+    assert plan.pairing.indices["side"].tolist() == list(range(10))
+    assert [u.index for u in plan.pairing.unpaired] == list(range(10))
+    rec, images = _imported(path)
+    assert rec.frame_numbers.tolist() == list(range(10, 20))
+    for k in range(10, 20):
+        np.testing.assert_array_equal(images[k, "top"], frames[k])
+        np.testing.assert_array_equal(images[k, "side"], frames[k])
 
 
 # ---------------------------------------------------------------------------------------------

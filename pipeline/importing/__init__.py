@@ -98,6 +98,7 @@ class ImportOptions:
     pair_tolerance_s: float | None = None  # default: half the shortest median frame period
     name: str | None = None
     overwrite: bool = False
+    image_format: str | None = None  # the writer's image storage (png, mcap); None: its default
 
 
 @dataclass
@@ -433,6 +434,8 @@ def run_import(opts: ImportOptions, *, progress: bool = False, plan: ImportPlan 
         extra_columns=extra,
         meta={"import": import_meta(plan)},
         overwrite=opts.overwrite,
+        # only when asked for: the writer's own default is the recording package's choice
+        **({} if opts.image_format is None else {"image_format": opts.image_format}),
     ) as writer:
         for cam, img in backgrounds.items():
             writer.write_background(cam, img)
