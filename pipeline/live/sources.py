@@ -120,6 +120,11 @@ class ReplaySource:
                     break
                 self._frames.append(fr)
 
+    @property
+    def preloaded(self) -> list[Frame]:
+        """The decoded frames (``preload=True``), in recording order; [] otherwise."""
+        return list(self._frames or [])
+
     def _iter_recording(self) -> Iterator[Frame]:
         return iter(self._frames) if self._frames is not None else iter(self.rec)
 

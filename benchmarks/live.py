@@ -1,0 +1,129 @@
+"""Live replay of a 1936x1216 recording at 30 and 60 frames/s: latency and drops, and the chain
+per decoded frame.
+
+The sample recording's 18 pairs are decoded into memory first (a camera delivers raw buffers;
+PNG decoding is not part of the live path) and replayed in a loop at a fixed rate through
+:func:`pipeline.live.session.run_session` with its default queue of 2 pairs: the acquisition
+thread stamps each pair with the host clock when it is released, the main thread runs the
+vision chain (``pipeline.vision.VisionChain``) and publishes the tip on a real ZeroMQ PUB
+socket; latency is publication minus acquisition. The Foxglove view and the session recording
+are off (``--record`` turns the recording on: on 2 cores it competes with the chain).
+
+``chain_ms_full``: the chain (segmentation, carving, filtering, fitting, refinement) per decoded
+pair, median over the recording, one thread, measured in the same run. ``chain_ms_roi``: the
+same with a config that enables a region of interest (``--roi-config C.toml``); null when no
+such config is given, and today the chain has no ROI option (issue 15 item 5).
+
+Targets (issue 15): no drops at 30 fps; at 60 fps p99 latency <= 20 ms and drops <= 1 %.
+
+Example: .venv/bin/python benchmarks/live.py --seconds 4 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import Config
+from pipeline.live.session import LiveConfig, first_frame, replay_setup, run_session
+from pipeline.live.sources import ReplaySource
+from pipeline.logger import NullLogger
+from pipeline.vision import VisionChain
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def chain_ms(chain, frames, repeats: int) -> tuple[float, float]:
+    """Median wall and CPU (this thread) ms of ``chain.process`` over the decoded frames, after
+    one untimed warm-up. On a shared machine the wall time includes waiting for a core."""
+    chain.process(frames[0], NullLogger())
+    wall, cpu = [], []
+    for _ in range(repeats):
+        for fr in frames:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            chain.process(fr, NullLogger())
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+    return float(1e3 * np.median(wall)), float(1e3 * np.median(cpu))
+
+
+def session_at(recording: Path, rate_hz: float, seconds: float, chain, setup, record: bool):
+    n = max(1, round(rate_hz * seconds))
+    src = ReplaySource(recording, rate_hz=rate_hz, loop=10_000, max_frames=n, preload=True)
+    live = LiveConfig(tip_endpoint="tcp://127.0.0.1:0", ws_port=None, record=record)
+    with tempfile.TemporaryDirectory(prefix="cathtrack-bench-live-") as tmp:
+        s = run_session(src, setup, Config(), live, tmp, chain=chain, echo=lambda _m: None)
+    src.close()
+    return s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--recording", type=Path, default=ROOT / "recordings" / "sample")
+    ap.add_argument("--seconds", type=float, default=4.0, help="replay length per rate")
+    ap.add_argument("--repeats", type=int, default=2, help="passes over the recording (chain)")
+    ap.add_argument("--roi-config", type=Path, default=None, help="a config enabling the ROI")
+    ap.add_argument("--record", action="store_true", help="write session.mcap as well")
+    ap.add_argument("--json", action="store_true", help="print one JSON object last")
+    args = ap.parse_args()
+
+    src = ReplaySource(args.recording, preload=True)
+    frames = src.preloaded
+    w, h = frames[0].images[src.cameras[0]].shape[::-1]
+    setup = replay_setup(src.rec)
+    config = Config()
+    chain = VisionChain.from_recording(src.rec, config)
+    chain.process(first_frame(src.rec), NullLogger())  # numba compiles or loads its kernels
+    full_ms, full_cpu = chain_ms(chain, frames, args.repeats)
+    roi_ms = roi_cpu = None
+    if args.roi_config is not None:
+        roi_chain = VisionChain.from_recording(src.rec, Config.load(args.roi_config))
+        roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats)
+    print(f"{args.recording.name}: {len(frames)} decoded {w}x{h} pairs")
+    print(f"chain per decoded pair: full {full_ms:.1f} ms (CPU {full_cpu:.1f})", end="")
+    print(
+        ", ROI: no ROI option given (null)"
+        if roi_ms is None
+        else f", ROI {roi_ms:.1f} ms (CPU {roi_cpu:.1f})"
+    )
+    load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
+    print(f"load average {load} on {os.cpu_count()} cores")
+
+    res: dict = {"image_w": int(w), "image_h": int(h), "chain_ms_full": full_ms}
+    res.update({"chain_ms_roi": roi_ms, "chain_cpu_ms_full": full_cpu, "chain_cpu_ms_roi": roi_cpu})
+    res["load_average"] = float(load) if load != "?" else None
+    for rate in (30, 60):
+        s = session_at(args.recording, rate, args.seconds, chain, setup, args.record)
+        lat = s["latency_ms"]
+        print(
+            f"{rate} fps: {s['pairs_acquired']} pairs, {s['pairs_processed']} processed, "
+            f"{s['dropped_behind']} dropped behind ({100 * s['dropped_behind_fraction']:.1f} %), "
+            f"latency p50 {lat['p50']:.1f} / p99 {lat['p99']:.1f} / max {lat['max']:.1f} ms, "
+            f"chain p50 {s['chain_ms']['p50']:.1f} ms"
+            + (f", {s['record_dropped']} not recorded" if args.record else "")
+        )
+        res[f"pairs_{rate}fps"] = s["pairs_acquired"]
+        res[f"drops_{rate}fps"] = s["dropped_behind"] + s["unpaired_total"]
+        res[f"drop_fraction_{rate}fps"] = s["dropped_behind_fraction"]
+        res[f"p50_latency_ms_{rate}fps"] = lat["p50"]
+        res[f"p99_latency_ms_{rate}fps"] = lat["p99"]
+        res[f"max_latency_ms_{rate}fps"] = lat["max"]
+        res[f"chain_ms_{rate}fps"] = s["chain_ms"]["p50"]
+    met = {
+        "no_drops_30fps": res["drops_30fps"] == 0,
+        "p99_20ms_60fps": res["p99_latency_ms_60fps"] <= 20.0,
+        "drops_1pct_60fps": res["drop_fraction_60fps"] <= 0.01,
+    }
+    print("targets: " + ", ".join(f"{k} {'met' if v else 'missed'}" for k, v in met.items()))
+    if args.json:
+        print(json.dumps({**res, **{f"target_{k}": v for k, v in met.items()}}))
+
+
+if __name__ == "__main__":
+    main()
