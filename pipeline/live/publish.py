@@ -175,7 +175,10 @@ class LiveView:
             raise ValueError(f"view image_every must be >= 1, got {image_every}")
         self.context = foxglove.Context()
         self.listener = _Listener()
-        self.server = _start_server(self.context, host, port, 256, self.listener)
+        try:
+            self.server = _start_server(self.context, host, port, 256, self.listener)
+        except RuntimeError as e:  # FoxgloveError: the port is taken, the address not ours
+            raise ValueError(f"Foxglove view on {host}:{port}: {e}") from None
         self.port = self.server.port
         self.url = f"ws://{host}:{self.port}"
         cfg = LoggingConfig(image_every=1, image_scale=image_scale, masks=False)
