@@ -230,7 +230,7 @@ class UltrasoundConfig(_Section):
 
 
 class FittingConfig(_Section):
-    """Rigid-link fitter (pipeline/fitting.py, thesis §2.4)."""
+    """Rigid-link fitter (pipeline/fitting/, thesis §2.4)."""
 
     n_links: int | Literal["auto"] = 5
     n_links_max: int = Field(30, ge=1, description="upper bound of the automatic number of links")
@@ -249,7 +249,9 @@ class FittingConfig(_Section):
     magnet_length_m: float = Field(
         0.0,
         ge=0,
-        description="rigid magnet at the tip fitted as a cylinder (a Catheter passed in wins)",
+        description="only without a catheter (a bare cloud, e.g. ultrasound centres): the tip's "
+        "rigid magnet, fitted as a cylinder (m); ignored whenever a Catheter is known (every "
+        "recording has one), whose own magnet_length_m is used",
     )
     hull_slice_axis_world: tuple[float, float, float] | None = Field(
         None,

@@ -49,7 +49,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from pipeline.config import FilteringConfig
-from pipeline.fitting import _nearest_sample_nb
+from pipeline.fitting.kernels import nearest_sample_nb
 from pipeline.types import Catheter, Cloud
 
 _T_DEFAULT = np.array([[0.0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])
@@ -719,7 +719,7 @@ def _track_distance_fast(P: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.n
     cache of a kernel does not notice a change of a kernel it calls from another module.)"""
     P = np.ascontiguousarray(P, dtype=np.float64)
     C = np.ascontiguousarray(C, dtype=np.float64)
-    return _track_distance_nb(P, C, _nearest_sample_nb(P, C))
+    return _track_distance_nb(P, C, nearest_sample_nb(P, C))
 
 
 @njit(cache=True)

@@ -260,9 +260,10 @@ def test_joint_moving_average_reduces_jitter_of_fits():
 
 
 def test_compiled_march_matches_numpy_reference():
-    # fit_links runs the numba march; the NumPy one (_march) is its reference: same joints on
+    # fit_links runs the numba march; the NumPy one (march_reference) is its reference: same joints on
     # a bent tube with a wide magnet and stray points, with and without the tube constraint
-    from pipeline.fitting import _march, _march_nb
+    from pipeline.fitting.kernels import march_nb
+    from pipeline.fitting.march_reference import march_reference
 
     s, C = planar_centerline([(0.045, np.radians(80) / 0.045), (0.005, 0.0)], plane_deg=-40.0)
     P = tube_cloud(s, C, lambda s: np.where(s > 0.045, 0.003, R_BODY), 3e-4, seed=6)
@@ -270,27 +271,29 @@ def test_compiled_march_matches_numpy_reference():
     P = np.vstack([P, C[rng.integers(0, len(C), 40)] + rng.normal(0, 2e-3, (40, 3))])
     u = np.array([1.0, 0.0, 0.0])
     for tube_r in (0.0, 1.8 * R_BODY):
-        ref = _march(P, C[0], u, 0.0025, 4, 2.5, 0.055, tube_r)
-        got = _march_nb(P, C[0].copy(), u, 0.0025, 4, 2.5, 0.055, tube_r)
+        ref = march_reference(P, C[0], u, 0.0025, 4, 2.5, 0.055, tube_r)
+        got = march_nb(P, C[0].copy(), u, 0.0025, 4, 2.5, 0.055, tube_r)
         assert ref.shape[0] >= 15 and got.shape == ref.shape
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("seed", range(6))
 def test_compiled_projection_matches_kdtree_reference(seed):
-    # fit_links projects with the pruned compiled search; the cKDTree one (_project) is its
+    # fit_links projects with the pruned compiled search; the cKDTree one (project_reference) is its
     # reference: the same nearest sample for every point, the same arc length and distance,
     # on helices whose turns come back near each other (the bound must not skip a turn)
-    from pipeline.fitting import _densify, _project, _project_nb
+    from pipeline.fitting.centreline_fit import project
+    from pipeline.fitting.centreline_reference import project_reference
+    from pipeline.fitting.march import densify
 
     rng = np.random.default_rng(seed)
     t = np.linspace(0.0, rng.uniform(1.0, 8.0), rng.integers(5, 40))
     V = 0.02 * np.column_stack([np.cos(t), np.sin(t), 0.05 * t])
-    samples, s_smp, tng = _densify(V, rng.uniform(1e-4, 5e-4), 1e-3)
+    samples, s_smp, tng = densify(V, rng.uniform(1e-4, 5e-4), 1e-3)
     P = V[rng.integers(0, len(V), 2000)] + rng.normal(0.0, 3e-3, (2000, 3))
     P = np.vstack([P, rng.uniform(-0.03, 0.03, (200, 3))])  # far from the curve, any order
-    s_ref, d_ref, j_ref = _project(P, samples, s_smp, tng)
-    s_nb, d_nb, j_nb = _project_nb(P, samples, s_smp, tng)
+    s_ref, d_ref, j_ref = project_reference(P, samples, s_smp, tng)
+    s_nb, d_nb, j_nb = project(P, samples, s_smp, tng)
     # the same nearest samples and the same arithmetic after them: equal to the bit (the
     # fitter's end detection counts grid-quantised arc lengths in bins, so a last-bit change
     # can move a bin edge)
@@ -302,9 +305,10 @@ def test_compiled_projection_matches_kdtree_reference(seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
     # fit_links' local quadratic bins the points in one compiled pass; the bincount version
-    # (_local_quadratic) is its reference, equal to the bit, on a noisy bent tube whose arc
+    # (local_quadratic_reference) is its reference, equal to the bit, on a noisy bent tube whose arc
     # lengths run past both ends of the knot range
-    from pipeline.fitting import _local_quadratic, _local_quadratic_compiled, _local_quadratic_nb
+    from pipeline.fitting.centreline_fit import local_quadratic
+    from pipeline.fitting.centreline_reference import local_quadratic_reference
 
     s, C = planar_centerline([(0.02, 0.0), (0.03, 40.0)], plane_deg=30.0)
     P = tube_cloud(s, C, lambda s: np.full_like(s, R_BODY), 3e-4, seed=seed)
@@ -312,12 +316,12 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
     s_pts = P[:, 0] + rng.normal(0, 2e-4, len(P))  # a rough arc-length coordinate
     lo, hi = 0.002 + 1e-3 * seed, 0.045
     for h in (0.003, 0.0015):
-        ref = _local_quadratic(s_pts, P, lo, hi, 5e-4, h)
-        got = _local_quadratic_nb(s_pts, P, lo, hi, 5e-4, h)
+        ref = local_quadratic_reference(s_pts, P, lo, hi, 5e-4, h)
+        got = local_quadratic(s_pts, P, lo, hi, 5e-4, h, solve="numpy")
         for a, b in zip(ref, got, strict=True):
             np.testing.assert_array_equal(a, b)
         # compiled through the solves: the same fit to rounding (sums in another order)
-        knots, C, D = _local_quadratic_compiled(s_pts, P, lo, hi, 5e-4, h)
+        knots, C, D = local_quadratic(s_pts, P, lo, hi, 5e-4, h, solve="compiled")
         np.testing.assert_array_equal(knots, ref[0])
         np.testing.assert_allclose(C, ref[1], rtol=0, atol=1e-14)
         np.testing.assert_allclose(D, ref[2], rtol=0, atol=1e-10)
@@ -326,15 +330,16 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
 def test_compiled_group_median_equals_lexsort_reference():
     # the per-knot upper median of the fitter's trimming, compiled, against the lexsort one:
     # equal values with ties (grid-quantised distances) and empty groups
-    from pipeline.fitting import _group_upper_median, _group_upper_median_nb
+    from pipeline.fitting.centreline_reference import group_upper_median_reference
+    from pipeline.fitting.kernels import group_upper_median_nb
 
     rng = np.random.default_rng(4)
     for n in (1, 7, 120):
         g = rng.integers(0, n, 3000)
         g = g[g % 5 != 3] if n > 5 else g  # some groups empty
         d = np.round(rng.uniform(0, 2e-3, g.size), 4)  # many ties
-        c_ref, m_ref = _group_upper_median(g, d, n)
-        c_nb, m_nb = _group_upper_median_nb(g, d, n)
+        c_ref, m_ref = group_upper_median_reference(g, d, n)
+        c_nb, m_nb = group_upper_median_nb(g, d, n)
         np.testing.assert_array_equal(c_nb, c_ref)
         np.testing.assert_array_equal(m_nb, m_ref)
 
@@ -342,7 +347,7 @@ def test_compiled_group_median_equals_lexsort_reference():
 def test_compiled_circle_radius_matches_fit_circle():
     # the fitter's curvatures take the radius from the compiled fit; fit_circle (NumPy) is its
     # reference: the same radius to rounding on arcs in random planes, inf for collinear points
-    from pipeline.fitting import _circle_radius
+    from pipeline.fitting.geometry import circle_radius
 
     rng = np.random.default_rng(9)
     for _ in range(100):
@@ -352,15 +357,16 @@ def test_compiled_circle_radius_matches_fit_circle():
         P += rng.normal(0.0, 1e-3 * R, P.shape)
         P = P @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T + rng.normal(size=3)
         r_ref = fit_circle(P)[2]
-        assert _circle_radius(P) == pytest.approx(r_ref, rel=1e-9)
+        assert circle_radius(P) == pytest.approx(r_ref, rel=1e-9)
     line = np.outer(np.linspace(0.0, 0.05, 12), [1.0, 2.0, 3.0])
-    assert np.isinf(fit_circle(line)[2]) and np.isinf(_circle_radius(line))
+    assert np.isinf(fit_circle(line)[2]) and np.isinf(circle_radius(line))
 
 
 def test_compiled_piecewise_linear_equals_numpy_reference():
     # the curvature breaks' dynamic programme, compiled, against the NumPy one: the same splits
     # and SSE (to the bit) for every number of pieces, with ties (rounded data)
-    from pipeline.fitting import _piecewise_linear_all, _piecewise_linear_all_ref
+    from pipeline.fitting.segments import piecewise_linear_all
+    from pipeline.fitting.segments_reference import piecewise_linear_all_reference
 
     rng = np.random.default_rng(2)
     for t in range(60):
@@ -370,15 +376,16 @@ def test_compiled_piecewise_linear_equals_numpy_reference():
         if t % 3 == 0:
             y = np.round(y, 2)
         m, min_len = int(rng.integers(1, 6)), int(rng.integers(1, 8))
-        sse, bounds = _piecewise_linear_all(x, y, m, min_len)
-        sse_ref, bounds_ref = _piecewise_linear_all_ref(x, y, m, min_len)
+        sse, bounds = piecewise_linear_all(x, y, m, min_len)
+        sse_ref, bounds_ref = piecewise_linear_all_reference(x, y, m, min_len)
         assert bounds == bounds_ref
         np.testing.assert_array_equal(sse, sse_ref)
 
 
 def test_compiled_end_offsets_match_numpy_reference():
     # step 4a of fit_links (the ends' lateral offsets), compiled, against the NumPy one
-    from pipeline.fitting import _end_offsets, _end_offsets_nb
+    from pipeline.fitting.centreline_reference import end_offsets_reference
+    from pipeline.fitting.kernels import end_offsets_nb
 
     rng = np.random.default_rng(5)
     knots = np.linspace(0.0, 0.05, 101)
@@ -389,6 +396,6 @@ def test_compiled_end_offsets_match_numpy_reference():
     Pk = np.column_stack([np.interp(sk, knots, C[:, a]) for a in range(3)])
     Pk += rng.normal(0.0, 3e-4, Pk.shape) + np.array([0.0, 2e-4, -1e-4])  # an offset to find
     for s0, s1, min_points in ((0.0, 0.05, 8), (0.001, 0.049, 8), (0.0, 0.05, 10_000)):
-        ref = _end_offsets(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
-        got = _end_offsets_nb(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
+        ref = end_offsets_reference(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
+        got = end_offsets_nb(sk, Pk, knots, C, D, s0, s1, 0.003, min_points)
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
