@@ -294,6 +294,24 @@ def test_video_clocks_container_and_creation_time(small_rig, tmp_path):
         np.testing.assert_array_equal(images[k, "side"], frames[k])
 
 
+def test_format_option_reaches_the_writer(small_rig, tmp_path):
+    """--format mcap: the images go to the writer's MCAP store and read back unchanged."""
+    top, side = _noise_images(3, 16), _noise_images(3, 17)
+    _encode(tmp_path / "top.mkv", top, "ffv1", "gray")
+    _encode(tmp_path / "side.mkv", side, "ffv1", "gray")
+    videos = {c: str(tmp_path / f"{c}.mkv") for c in ("top", "side")}
+    path, _ = run_import(
+        ImportOptions(
+            out=tmp_path / "rec", rig=small_rig, catheter=SAMPLE, videos=videos, image_format="mcap"
+        )
+    )
+    assert (path / "recording.mcap").is_file() and not list((path / "images").glob("0*.png"))
+    _, images = _imported(path)
+    for k in range(3):
+        np.testing.assert_array_equal(images[k, "top"], top[k])
+        np.testing.assert_array_equal(images[k, "side"], side[k])
+
+
 # ---------------------------------------------------------------------------------------------
 # image sequences
 

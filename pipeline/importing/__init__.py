@@ -308,8 +308,8 @@ def import_meta(plan: ImportPlan, max_unpaired: int = 1000) -> dict:
     meta = {
         "cathtrack_version": __version__,
         "date_utc": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
-        "rig": str(o.rig),
-        "catheter": str(o.catheter),
+        "rig": str(Path(o.rig).resolve()),
+        "catheter": str(Path(o.catheter).resolve()),
         "sources": {c: s.describe() for c, s in plan.cameras.items()},
         "reference_camera": p.cameras[0],
         "frame_numbers": f"the index of the {p.cameras[0]!r} frame in its source (time order)",
@@ -320,6 +320,7 @@ def import_meta(plan: ImportPlan, max_unpaired: int = 1000) -> dict:
             "fps": o.fps,
             "name_pattern": o.name_pattern,
             "image_time_unit": o.image_time_unit or o.time_unit,
+            "image_format": o.image_format or "the writer's default",
         },
         "counts": {
             "frames_per_camera": {c: len(s) for c, s in plan.cameras.items()},
@@ -335,7 +336,7 @@ def import_meta(plan: ImportPlan, max_unpaired: int = 1000) -> dict:
     log = plan.field_log
     if log is not None:
         meta["field"] = {
-            "file": str(log.path),
+            "file": str(log.path.resolve()),
             "columns": log.columns,
             "field_unit": o.field_unit,
             "time_unit": o.time_unit,

@@ -155,7 +155,7 @@ class VideoCamera:
 
     def describe(self) -> dict:
         return {
-            "video": str(self.path),
+            "video": str(self.path.resolve()),
             "container": self.container_format,
             "codec": self.codec,
             "pix_fmt": self.pix_fmt,
@@ -339,7 +339,7 @@ class ImageCamera:
         return {
             "images": self.pattern,
             "files": len(self),
-            "first": str(self.files[0]),
+            "first": str(self.files[0].resolve()),
             "bit_depth": 16 if self.dtype == np.uint16 else 8,
             "bayer": self.bayer,
             "times": self.time_source,
