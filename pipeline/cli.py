@@ -837,7 +837,7 @@ def import_cmd(
     field_columns: str = typer.Option(
         "0,1,2,3", "--field-columns", help="t,bx,by,bz[,fx,fy,fz]: header names or 0-based indices"
     ),
-    field_unit: str = typer.Option("T", "--field-unit", help="T, mT or G (force always N)"),
+    field_unit: str = typer.Option("T", "--field-unit", help="T, mT, uT or G (force always N)"),
     time_unit: str = typer.Option("s", "--time-unit", help="unit of the field log's times"),
     image_time_unit: str | None = typer.Option(
         None,

@@ -373,6 +373,9 @@ def describe_plan(plan: ImportPlan, max_list: int = 20) -> str:
         lines.append(
             f"  camera {cam}: {len(src)} frames, {span}{rate}, {src.width}x{src.height}: {what}"
         )
+    spare = [c for c in plan.rig.names if c not in plan.cameras]
+    if spare:
+        lines.append(f"  rig cameras not imported: {', '.join(spare)}")
     lines.append(
         f"paired: {len(p)} frames (tolerance ±{p.tolerance_ns / 1e9:.6g} s, reference camera "
         f"{p.cameras[0]!r}), {plan.frame_rate_hz:.4g} frames/s"

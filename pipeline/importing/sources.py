@@ -13,9 +13,10 @@ size, and the images in order as the recording folder stores them: mono, 8- or 1
   component stay 16-bit (``gray16le``).
 * **Images**: PNG, TIFF, JPEG, BMP (anything ``cv2.imread`` reads), 8- or 16-bit, read
   unchanged; colour is converted to grey (``COLOR_BGR2GRAY``, the luma weights), a raw Bayer
-  mosaic is demosaiced to grey (``COLOR_Bayer..2GRAY``). The segmentation stage takes grey
-  or BGR, but the carving and the refinement compare one intensity per pixel, and a grey
-  recording is a third of the size.
+  mosaic is demosaiced to grey (``COLOR_Bayer..2GRAY``). Images are the only input of
+  the segmentation stage, which takes grey or BGR but reduces BGR to one value per pixel
+  anyway (the largest channel difference to the background; grey for its no-background
+  fallback), so grey loses little and stores a third of the bytes.
 """
 
 from __future__ import annotations
