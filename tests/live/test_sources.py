@@ -45,10 +45,9 @@ def fake_gige_camera():
     """Aravis' simulated GigE Vision camera on 127.0.0.1, started and stopped here, bounded."""
     if shutil.which(FAKE_GV) is None:
         pytest.skip(f"{FAKE_GV} is missing (Debian aravis-tools; make test installs it)")
-    pytest.importorskip("gi", reason="PyGObject (the live extra) is missing")
     from pipeline.live.sources import _aravis
 
-    arv = _aravis()
+    arv = _aravis()  # make test installs PyGObject (the live extra): a ValueError says so
     proc = subprocess.Popen(
         [FAKE_GV, "-i", "127.0.0.1", "-s", SERIAL],
         stdout=subprocess.DEVNULL,
