@@ -226,8 +226,9 @@ def ideal_capture(radiance: np.ndarray) -> np.ndarray:
 class Shadow:
     """The catheter's shadow on the backdrop, cast by each camera's lamp.
 
-    Each camera has a lamp beside its lens (``lamp_offset_m`` along the camera's x axis, in the
-    lens plane: a ring or bar light next to the camera, the usual machine-vision setup) of
+    Each camera has a lamp beside its lens (``lamp_offset_m`` from it in the lens plane,
+    ``lamp_direction_deg`` from the camera's x axis toward its y axis: 90, across the insertion
+    axis in both BigMag views; a bar light next to the camera, a usual machine-vision setup) of
     radius ``lamp_radius_m`` (sampled at ``samples`` points on a disc facing the scene, so the
     shadow has a penumbra), and sees a flat backdrop normal to its optical axis,
     ``backdrop_behind_base_m`` behind the catheter's base (the gel phantom's floor for the top
@@ -242,6 +243,7 @@ class Shadow:
 
     name: ClassVar[str] = "shadow"
     lamp_offset_m: float = 0.02
+    lamp_direction_deg: float = 90.0
     lamp_radius_m: float = 0.006
     backdrop_behind_base_m: float = 0.02
     strength: float = 0.25
@@ -251,7 +253,8 @@ class Shadow:
         """World positions (samples, 3) of the lamp's sample points (centre first)."""
         T = camera.T_world_cam
         R, c = T[:3, :3], T[:3, 3]
-        centre = c + self.lamp_offset_m * R[:, 0]
+        a = math.radians(self.lamp_direction_deg)
+        centre = c + self.lamp_offset_m * (math.cos(a) * R[:, 0] + math.sin(a) * R[:, 1])
         if self.samples <= 1 or self.lamp_radius_m <= 0:
             return centre[None, :]
         phi = 2 * np.pi * np.arange(self.samples - 1) / (self.samples - 1)

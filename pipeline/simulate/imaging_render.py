@@ -138,6 +138,9 @@ def _rel(outer, inner):
     return slice(y0, y0 + inner[3] - inner[1]), slice(x0, x0 + inner[2] - inner[0])
 
 
+_BACKDROPS: dict[tuple, np.ndarray] = {}
+
+
 class ImagingRenderer:
     """Renders an :class:`ImagingSequence`'s frames under a list of conditions.
 
@@ -195,12 +198,32 @@ class ImagingRenderer:
         for name in self.cameras:
             cam = self.rig.cameras[name]
             W, H = cam.image_size
-            st: dict = {"bg": self.renderer._background_f32(name)}
+            st: dict = {"bg": self._backdrop(name)}
             st["illum"] = None if illum is None else illum.field(W, H)
             st["coil"] = None if self.coil is None else self.coil.cover(cam)
             st["sheath"] = None if self.sheath is None else self._sheath_layer(cam)
             st["shade_cfg"] = self._shade_config(st["bg"])
             self._cam[name] = st
+
+    def _backdrop(self, name: str) -> np.ndarray:
+        """The renderer's backdrop of camera ``name``, shared by renderers of the same camera,
+        config and seed (the protocol renders one per condition; each costs ~0.4 s)."""
+        cam = self.rig.cameras[name]
+        key = (
+            name,
+            cam.K.tobytes(),
+            cam.T_cam_world.tobytes(),
+            cam.image_size,
+            self.config,
+            self.seed,
+        )
+        if key not in _BACKDROPS:
+            if len(_BACKDROPS) >= 8:
+                _BACKDROPS.pop(next(iter(_BACKDROPS)))
+            _BACKDROPS[key] = self.renderer._background_f32(name)
+            _BACKDROPS[key].setflags(write=False)
+        self.renderer._bg[name] = _BACKDROPS[key]
+        return _BACKDROPS[key]
 
     # -- appearance of the catheter
     def _shade_config(self, bg: np.ndarray) -> RenderConfig:

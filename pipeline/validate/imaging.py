@@ -421,9 +421,12 @@ def _json(x):
 def _console(enabled: bool):
     if not enabled:
         return None
+    import sys
+
     from rich.console import Console
 
-    return Console()
+    # the table is wide: a log file (no terminal) gets it unwrapped
+    return Console() if sys.stdout.isatty() else Console(width=170)
 
 
 def _fmt(v, digits=3) -> str:
