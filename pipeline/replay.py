@@ -79,7 +79,7 @@ def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
         "truth_centerline_world": fr.truth_centerline_world,
         "references": dict(references or {}),
     }
-    if fr.cloud_world is None or fr.field_world_T is None:
+    if fr.cloud_world is None:
         reason = fr.reason or "no filtered cloud in the run's MCAP"
         return VisionOutput(status="dropped", reason=reason, **common)
     cloud = Cloud(np.asarray(fr.cloud_world, dtype=np.float64), voxel_m=chain.grid.voxel_m)

@@ -657,6 +657,8 @@ def _html(run: RunData, plots: list[str]) -> str:
         f"<tr><th>{_e(k)}</th><td class='name'>{_e(v)}</td></tr>"
         for k, v in s.get("versions", {}).items()
     )
+    notes = "".join(f"<li>{_e(n)}</li>" for n in s.get("notes", []))
+    notes_html = f"<h2>Notes</h2><ul id='notes'>{notes}</ul>" if notes else ""
     now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
@@ -664,6 +666,7 @@ def _html(run: RunData, plots: list[str]) -> str:
 <h1>cathtrack run report: {_e(s["recording"])}</h1>
 <p class="note">Written {now} from summary.json, results.csv and config.toml of this run folder.</p>
 <table id="overview">{ov}</table>
+{notes_html}
 <h2>Tip error against truth</h2>
 {_headline_html(headline_rows(s))}
 {figs.get("tip_error", "")}

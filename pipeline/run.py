@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -90,16 +91,42 @@ def estimate_sequence(
         notes.append(message)
 
     fits = _smooth(vision, config, rec.T_world_base)
+    model_in = [_model_input(v) for v in vision]
+    has_field = [bool(np.all(np.isfinite(m.field_world_T))) for m in model_in]
     learnt: dict = {}
-    estimators = build_estimators(rec, vision, fits, config, log=note, info=learnt)
+    estimators = []
+    if not any(has_field):
+        note(NO_FIELD_NOTE)
+    else:  # frames without a field take no part in identification
+        known = [f if ok else None for f, ok in zip(fits, has_field, strict=True)]
+        estimators = build_estimators(rec, model_in, known, config, log=note, info=learnt)
     results = [
-        _estimate_frame(v, fit, estimators, note) for v, fit in zip(vision, fits, strict=True)
+        _estimate_frame(v, m, fit, estimators, note)
+        for v, m, fit in zip(vision, model_in, fits, strict=True)
     ]
     noise = {k: learnt[k] for k in ("ekf_measurement_std_rad", "ekf_tip_std_m") if k in learnt}
     return SequenceResult(results, learnt.get("identification"), noise, notes)
 
 
-def _estimate_frame(v: VisionOutput, fit: LinkFit | None, estimators, note) -> FrameResult:
+NO_FIELD_NOTE = (
+    "the recording has no magnetic field: the model-based estimators (prbm_*, luenberger, "
+    "ekf) are left out, vision only"
+)
+
+
+def _model_input(v: VisionOutput) -> VisionOutput:
+    """What the model-based estimators see of a frame: its field, made unknown (NaN) when the
+    field or the gradient force is not finite, so that they skip the frame (the PRBM coasts
+    from its last solution, the observers wait) while vision keeps it."""
+    F = v.gradient_force_world_N
+    if np.all(np.isfinite(v.field_world_T)) and (F is None or np.all(np.isfinite(F))):
+        return v
+    return replace(v, field_world_T=np.full(3, np.nan), gradient_force_world_N=None)
+
+
+def _estimate_frame(
+    v: VisionOutput, model_in: VisionOutput, fit: LinkFit | None, estimators, note
+) -> FrameResult:
     """Every estimator's tip for one frame; one estimator failing does not stop the run."""
     tips: dict[str, np.ndarray] = {}
     joints: dict[str, np.ndarray] = {}
@@ -107,7 +134,7 @@ def _estimate_frame(v: VisionOutput, fit: LinkFit | None, estimators, note) -> F
         tips["vision"] = fit.tip_world
     for est in estimators:
         try:
-            tip = est.step(v, fit)
+            tip = est.step(model_in, fit)
         except ValueError as e:
             note(f"frame {v.index}: {est.name}: {e}")
             continue

@@ -279,14 +279,11 @@ class VisionChain:
 
 
 def _check_inputs(frame: Frame) -> None:
-    """Raise _Dropped for a frame the reader could not load or whose field is not finite."""
+    """Raise _Dropped for a frame the reader could not load. The field plays no part in
+    vision: a frame without one (NaN) is tracked, and only the model-based estimators skip
+    it (pipeline/run.py)."""
     if frame.status != "ok":
         raise _Dropped(frame.reason)
-    if not np.all(np.isfinite(frame.field_world_T)):
-        raise _Dropped(f"frame {frame.index}: non-finite field {frame.field_world_T}")
-    force = gradient_force(frame)
-    if force is not None and not np.all(np.isfinite(force)):
-        raise _Dropped(f"frame {frame.index}: non-finite gradient force {force}")
 
 
 def gradient_force(frame: Frame) -> np.ndarray | None:

@@ -97,19 +97,58 @@ def test_corrupt_image_drops_that_frame_and_the_run_goes_on(recording, tmp_path)
     assert all(r["status"] == "ok" for r in _rows(tmp_path / "run") if r["frame"] != str(victim))
 
 
-def test_non_finite_field_drops_that_frame(recording, tmp_path):
-    bad = tmp_path / "bad"
-    shutil.copytree(recording, bad)
-    lines = (bad / "frames.csv").read_text().splitlines()
+def _blank_field(src, dst, rows=None):
+    """A copy of recording ``src`` with the field columns of ``rows`` (data row positions;
+    None: all) left empty, as a lab's recording without a field has them."""
+    shutil.copytree(src, dst)
+    lines = (dst / "frames.csv").read_text().splitlines()
     header = lines[0].split(",")
-    row = lines[3].split(",")
-    row[header.index("B_y")] = "nan"
-    lines[3] = ",".join(row)
-    (bad / "frames.csv").write_text("\n".join(lines) + "\n")
-    summary = run_recording(bad, tmp_path / "run", _config(), progress=False)
-    assert [d["frame"] for d in summary["dropped"]] == [int(row[0])]
-    assert "field" in summary["dropped"][0]["reason"]
-    assert summary["processed"] == summary["frames"] - 1
+    cols = [header.index(k) for k in ("B_x", "B_y", "B_z")]
+    for k in range(1, len(lines)) if rows is None else [r + 1 for r in rows]:
+        row = lines[k].split(",")
+        for c in cols:
+            row[c] = ""
+        lines[k] = ",".join(row)
+    (dst / "frames.csv").write_text("\n".join(lines) + "\n")
+    return [int(lines[r + 1].split(",")[0]) for r in (rows or [])]
+
+
+def _tips(run_dir, estimator):
+    return {r["frame"]: r for r in _rows(run_dir) if r["estimator"] == estimator}
+
+
+def test_recording_without_a_field_is_tracked_by_vision_alone(recording, tmp_path):
+    """Issue 14: vision runs on every frame whatever the field holds; a recording without a
+    field gives the vision tips it gives with one, and the model-based estimators are left
+    out with one stated reason."""
+    from pipeline.run import NO_FIELD_NOTE
+
+    _blank_field(recording, tmp_path / "nofield")
+    cfg = _config()
+    with_field = run_recording(recording, tmp_path / "a", cfg, progress=False)
+    without = run_recording(tmp_path / "nofield", tmp_path / "b", cfg, progress=False)
+    assert without["estimators"] == ["vision"]
+    assert without["processed"] == with_field["processed"] == without["frames"]
+    assert without["notes"] == [NO_FIELD_NOTE]
+    a, b = _tips(tmp_path / "a", "vision"), _tips(tmp_path / "b", "vision")
+    assert a.keys() == b.keys()
+    for frame, row in a.items():
+        assert b[frame]["status"] == "ok"
+        for k in ("tip_x_m", "tip_y_m", "tip_z_m"):
+            assert b[frame][k] == row[k], frame  # bit for bit: the field plays no part
+    assert NO_FIELD_NOTE in (tmp_path / "b" / "report.html").read_text()
+
+
+def test_frame_without_a_field_keeps_vision_and_drops_only_the_model(recording, tmp_path):
+    (victim,) = _blank_field(recording, tmp_path / "bad", rows=[3])
+    summary = run_recording(tmp_path / "bad", tmp_path / "run", _config(), progress=False)
+    assert summary["dropped"] == [] and summary["processed"] == summary["frames"]
+    rows = {r["estimator"]: r for r in _rows(tmp_path / "run") if r["frame"] == str(victim)}
+    assert rows["vision"]["status"] == "ok"
+    assert rows["prbm_physics"]["status"] == "dropped"
+    assert rows["prbm_initial"]["status"] == "dropped"
+    others = [r for r in _rows(tmp_path / "run") if r["frame"] != str(victim)]
+    assert others and all(r["status"] == "ok" for r in others)
 
 
 def test_identified_estimators_and_compliance_file(tmp_path):

@@ -295,22 +295,23 @@ class McapRecording:
         if last_t is not None and t_ns <= last_t:
             raise ValueError(f"{where}: time stamp does not increase")
         fld = group["field"]
-        try:
-            B = np.array([fld["B_x"], fld["B_y"], fld["B_z"]], dtype=np.float64)
-        except (KeyError, TypeError):
+        try:  # null (NaN) components: no field known for this frame, vision only
+            B = np.array(
+                [np.nan if fld[k] is None else fld[k] for k in ("B_x", "B_y", "B_z")],
+                dtype=np.float64,
+            )
+        except (KeyError, TypeError, ValueError):
             raise ValueError(f"{where}: field message lacks B_x, B_y, B_z") from None
-        if not np.all(np.isfinite(B)):
-            raise ValueError(f"{where}: non-finite field {B.tolist()}")
         extra = {
             k: float(v)
             for k, v in fld.items()
             if k not in ("frame", "B_x", "B_y", "B_z") and v is not None
         }
-        # As folder.py: a NaN gradient force (stored as null by the logger) drops the frame.
-        if all(k in fld for k in GRADIENT_FORCE_COLUMNS):
-            force = [np.nan if fld[k] is None else float(fld[k]) for k in GRADIENT_FORCE_COLUMNS]
-            if not np.all(np.isfinite(force)):
-                raise ValueError(f"{where}: non-finite gradient force (F_x, F_y, F_z) {force}")
+        # As the folder format: a NaN gradient force (stored as null) is kept; the model-based
+        # estimators skip the frame, vision tracks it.
+        for k in GRADIENT_FORCE_COLUMNS:
+            if k in fld and fld[k] is None:
+                extra[k] = float("nan")
         images = {}
         got = group.get("images", {})
         for cam in self.cameras:

@@ -167,20 +167,34 @@ def test_image_size_must_match_the_rig(tmp_path, rig):
         open_recording(path).frame(0)
 
 
+def test_unknown_field_round_trips_as_empty_columns(tmp_path, rig):
+    """A frame without a field (NaN: before the field log starts, a vision-only lab) is
+    written with empty B columns and read back as NaN, the frame kept."""
+    from dataclasses import replace
+
+    frames = _frames()
+    frames[1] = replace(frames[1], field_world_T=np.full(3, np.nan))
+    path = _write(tmp_path, rig, frames)
+    row = (path / "frames.csv").read_text().splitlines()[2].split(",")
+    assert row[2:5] == ["", "", ""]
+    got = list(open_recording(path))
+    assert [f.status for f in got] == ["ok"] * 4
+    assert np.all(np.isnan(got[1].field_world_T))
+    np.testing.assert_array_equal(got[2].field_world_T, frames[2].field_world_T)
+
+
 def test_csv_problems(tmp_path, rig):
     path = _write(tmp_path, rig)
     csv_path = path / "frames.csv"
     good = csv_path.read_text()
     lines = good.splitlines()
-    # non-finite field
+    # an empty or non-finite field is no error: the frame is tracked by vision alone
     parts = lines[2].split(",")
-    parts[3] = "nan"
+    parts[2:5] = ["", "nan", ""]
     csv_path.write_text("\n".join([lines[0], lines[1], ",".join(parts), *lines[3:]]) + "\n")
-    with pytest.raises(ValueError, match="frame 12: non-finite field"):
-        open_recording(path)
-    dropped = list(open_recording(path, on_bad_frame="drop"))
-    assert dropped[1].status == "dropped" and "non-finite" in dropped[1].reason
-    assert dropped[2].status == "ok"
+    frames = list(open_recording(path))
+    assert frames[1].status == "ok" and np.all(np.isnan(frames[1].field_world_T))
+    assert np.all(np.isfinite(frames[0].field_world_T)) and frames[0].images
     # non-increasing timestamps
     parts = lines[3].split(",")
     parts[1] = lines[2].split(",")[1]
@@ -227,8 +241,10 @@ def test_writer_is_atomic_and_validates(tmp_path, rig):
     assert len(open_recording(path)) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]
     w = RecordingWriter(tmp_path / "x", rig=rig, catheter=CATHETER, frame_rate_hz=10)
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match="all finite or all NaN"):
         w.add_frame(0, 0, [np.nan, 0, 0])
+    with pytest.raises(ValueError, match="all finite or all NaN"):
+        w.add_frame(0, 0, [np.inf, np.inf, np.inf])
     with pytest.raises(ValueError, match="camera 'top' is 80x60"):
         w.add_frame(0, 0, [0, 0, 0], images={"top": np.zeros((10, 10), np.uint8)})
     w.add_frame(1, 5, [0, 0, 0], images={"top": frames[0].images["top"]})
