@@ -13,6 +13,11 @@ from typing import Literal
 import numpy as np
 
 Status = Literal["ok", "dropped"]
+# A tracked frame's quality (issue 13): ``ok`` consistent with everything we know; ``degraded``
+# usable but less certain (a refinement refused, a view disagreeing; its uncertainty says how
+# much); ``suspect`` failed a consistency check (length, base, re-projection): the observers
+# reject it and a controller should not act on it.
+Quality = Literal["ok", "degraded", "suspect"]
 
 
 @dataclass(frozen=True)
@@ -181,6 +186,9 @@ class VisionOutput:
     # (image, mask) by camera, kept only when asked (batch workers keep those of the frames
     # the run's MCAP shows, so that its sequence task logs them without decoding them again)
     previews: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None
+    quality: Quality = "ok"  # of a tracked frame (status "ok"); see Quality
+    quality_reason: str = ""  # why not "ok" ("; "-joined), empty when ok
+    tip_cov_world_m2: np.ndarray | None = None  # (3, 3) covariance of the vision tip, m^2
 
 
 @dataclass(frozen=True)
