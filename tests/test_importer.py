@@ -347,6 +347,29 @@ def test_16bit_tiff_sequence_with_times_csv_in_ms(small_rig, tmp_path):
     np.testing.assert_array_equal(rec.t_ns, want)
 
 
+def test_times_csv_without_header_either_column_order(small_rig, tmp_path):
+    """A times CSV without a header (file names are text too), time first or second."""
+    top, side = _noise_images(3, 18), _noise_images(3, 19)
+    ft = _write_seq(tmp_path / "s", "top", top, "png")
+    fs = _write_seq(tmp_path / "s", "side", side, "png")
+    (tmp_path / "top.csv").write_text("".join(f"{p.name},{0.5 * k}\n" for k, p in enumerate(ft)))
+    (tmp_path / "side.csv").write_text("".join(f"{0.5 * k};{p.name}\n" for k, p in enumerate(fs)))
+    path, _ = run_import(
+        ImportOptions(
+            out=tmp_path / "rec",
+            rig=small_rig,
+            catheter=SAMPLE,
+            images={c: str(tmp_path / "s" / f"{c}_*.png") for c in ("top", "side")},
+            times={c: str(tmp_path / f"{c}.csv") for c in ("top", "side")},
+        )
+    )
+    rec, images = _imported(path)
+    np.testing.assert_array_equal(rec.t_ns, [0, 500_000_000, 1_000_000_000])
+    for k in range(3):
+        np.testing.assert_array_equal(images[k, "top"], top[k])
+        np.testing.assert_array_equal(images[k, "side"], side[k])
+
+
 def test_colour_jpeg_converted_to_grey_as_opencv_does(small_rig, tmp_path):
     rng = np.random.default_rng(5)
     colour = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(3)]

@@ -51,8 +51,11 @@ def to_ns(text: str, unit_ns: int) -> int:
     return int((d * unit_ns).to_integral_value(rounding=decimal.ROUND_HALF_EVEN))
 
 
-def read_table(path: Path) -> tuple[list[str] | None, list[tuple[int, list[str]]]]:
-    """(header or None, [(line number, cells)]) of a CSV-like text file."""
+def read_table(
+    path: Path, header_test=None
+) -> tuple[list[str] | None, list[tuple[int, list[str]]]]:
+    """(header or None, [(line number, cells)]) of a CSV-like text file. The first row is
+    the header when ``header_test(cells)`` is true (default: some cell is not a number)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -75,7 +78,12 @@ def read_table(path: Path) -> tuple[list[str] | None, list[tuple[int, list[str]]
         cells = next(csv.reader([ln], delimiter=delim)) if delim else ln.split()
         rows.append((n, [c.strip() for c in cells]))
     header = None
-    if any(not _is_number(c) for c in rows[0][1] if c != ""):
+    if header_test is None:
+
+        def header_test(cells):
+            return any(not _is_number(c) for c in cells if c != "")
+
+    if header_test(rows[0][1]):
         header = rows[0][1]
         rows = rows[1:]
         if len(set(header)) != len(header):
