@@ -105,7 +105,8 @@ def main() -> None:
             f"{rate} fps: {s['pairs_acquired']} pairs, {s['pairs_processed']} processed, "
             f"{s['dropped_behind']} dropped behind ({100 * s['dropped_behind_fraction']:.1f} %), "
             f"latency p50 {lat['p50']:.1f} / p99 {lat['p99']:.1f} / max {lat['max']:.1f} ms, "
-            f"chain p50 {s['chain_ms']['p50']:.1f} ms"
+            f"chain p50 {s['chain_ms']['p50']:.1f} ms, queue wait p50 "
+            f"{s['queue_wait_ms']['p50']:.1f} ms, publish p50 {s['publish_ms']['p50']:.3f} ms"
             + (f", {s['record_dropped']} not recorded" if args.record else "")
         )
         res[f"pairs_{rate}fps"] = s["pairs_acquired"]
@@ -115,6 +116,8 @@ def main() -> None:
         res[f"p99_latency_ms_{rate}fps"] = lat["p99"]
         res[f"max_latency_ms_{rate}fps"] = lat["max"]
         res[f"chain_ms_{rate}fps"] = s["chain_ms"]["p50"]
+        res[f"queue_wait_ms_{rate}fps"] = s["queue_wait_ms"]["p50"]
+        res[f"publish_ms_{rate}fps"] = s["publish_ms"]["p50"]
     met = {
         "no_drops_30fps": res["drops_30fps"] == 0,
         "p99_20ms_60fps": res["p99_latency_ms_60fps"] <= 20.0,

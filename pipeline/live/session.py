@@ -166,6 +166,8 @@ class _Counts:
     rows: list = field(default_factory=list)
     latencies_ns: list = field(default_factory=list)
     chain_s: list = field(default_factory=list)
+    wait_ns: list = field(default_factory=list)  # acquisition -> taken off the queue
+    publish_ns: list = field(default_factory=list)  # chain done -> message sent
 
 
 class _Interrupted(BaseException):
@@ -338,13 +340,16 @@ def run_session(
                 continue
             except QueueClosed:
                 break
+            counts.wait_ns.append(time.time_ns() - fr.t_ns)
             t0 = time.perf_counter()
             out_v = chain.process(fr, NullLogger())
             counts.chain_s.append(time.perf_counter() - t0)
+            t_done = time.time_ns()
             msg = tip_message(
                 out_v, frame=fr.index, t_acquired_ns=fr.t_ns, field_world_T=B, field_age_ns=age
             )
             t_pub = publisher.send(msg)
+            counts.publish_ns.append(t_pub - t_done)
             counts.processed += 1
             counts.tracked += msg["status"] == "ok"
             counts.latencies_ns.append(t_pub - fr.t_ns)
@@ -411,6 +416,10 @@ def _summary(counts, queue_, pairer, source, recorder, field_input, wall_s, inte
         "record_dropped": 0 if recorder is None else recorder.dropped,
         "latency_ms": percentiles_ms(counts.latencies_ns),
         "chain_ms": percentiles_ms([s * 1e9 for s in counts.chain_s]),
+        # the latency's parts: waiting in the queue (and for the main thread), building and
+        # sending the message
+        "queue_wait_ms": percentiles_ms(counts.wait_ns),
+        "publish_ms": percentiles_ms(counts.publish_ns),
         "rate_acquired_hz": acquired / wall_s if wall_s > 0 else 0.0,
     }
 
