@@ -1,4 +1,10 @@
-"""The `cathtrack` command line. Each command is a thin wrapper around a library function."""
+"""The `cathtrack` command line. Each command is a thin wrapper around a library function.
+
+Exit codes, the same for every command: 0 done; 2 bad input (a missing or unreadable file, bad
+data, a bad option), with one line ``error: <message>`` on stderr (:func:`_fail`); 1 the
+command ran but its result failed (a run that tracked no frame, a batch with a failed
+recording, a rig check over its thresholds).
+"""
 
 from __future__ import annotations
 
@@ -8,32 +14,63 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
+try:  # typer >= 0.2x carries its own copy of click; its commands raise that copy's errors
+    from typer._click.exceptions import NoArgsIsHelpError, UsageError
+except ImportError:  # pragma: no cover - typer on the click package
+    from click.exceptions import NoArgsIsHelpError, UsageError
+
+
+def _fail(message: str) -> None:
+    """The one error exit: ``error: <message>`` as one line on stderr, exit code 2."""
+    from rich.console import Console
+    from rich.markup import escape
+
+    line = " ".join(str(message).split())  # one line, whatever the message holds
+    Console(stderr=True, soft_wrap=True, highlight=False).print(
+        f"[bold red]error:[/] {escape(line)}"
+    )
+    raise typer.Exit(2)
+
+
+def _usage_message(e: UsageError) -> str:
+    """Click's own parameter errors, as one line with where to look."""
+    where = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
+    return f"{e.format_message()}{where}"
+
 
 class _CleanErrors(TyperGroup):
     """Bad input is a short ``error: <message>`` on stderr and exit code 2, not a traceback.
 
     Library code raises ``ValueError`` (bad data, naming file/camera/frame) or ``OSError``
-    (missing or unreadable files); every command of every sub-app runs inside this ``invoke``.
-    ``CATHTRACK_DEBUG=1`` re-raises, for the full traceback.
+    (missing or unreadable files); click raises ``UsageError`` for a bad option or argument.
+    Every command of every sub-app runs inside this ``invoke`` (and its options are parsed
+    there), so all of them end in :func:`_fail`. ``CATHTRACK_DEBUG=1`` re-raises, for the
+    full traceback.
     """
+
+    def parse_args(self, ctx, args):
+        try:
+            return super().parse_args(ctx, args)
+        except NoArgsIsHelpError:
+            raise
+        except UsageError as e:
+            _fail(_usage_message(e))
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except NoArgsIsHelpError:
+            raise  # `cathtrack calibrate` alone prints its help
+        except UsageError as e:
+            _fail(_usage_message(e))
         except (ValueError, OSError) as e:
             if os.environ.get("CATHTRACK_DEBUG", "") not in ("", "0"):
                 raise
-            from rich.console import Console
-            from rich.markup import escape
-
             if isinstance(e, OSError) and e.filename is not None and e.strerror:
                 message = f"{e.filename}: {e.strerror}"  # not "[Errno 2] No such file ..."
             else:
                 message = str(e) or type(e).__name__
-            Console(stderr=True, soft_wrap=True, highlight=False).print(
-                f"[bold red]error:[/] {escape(message)}"
-            )
-            raise typer.Exit(2) from None
+            _fail(message)
 
 
 app = typer.Typer(
@@ -310,11 +347,7 @@ def report_cmd(
     """
     from pipeline.report import write_run_report
 
-    try:
-        typer.echo(f"wrote {write_run_report(run_dir)}")
-    except ValueError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
+    typer.echo(f"wrote {write_run_report(run_dir)}")
 
 
 # --- batch (pipeline/batch.py) ---
@@ -470,26 +503,22 @@ def simulate_cmd(
     from pipeline.simulate.scenarios import SCENARIOS, simulate
 
     if scenario not in SCENARIOS:
-        raise typer.BadParameter(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
+        raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     config = RenderConfig() if noise is None else replace(RenderConfig(), noise_read_dn=noise)
-    try:
-        report = simulate(
-            scenario,
-            out,
-            frames=frames,
-            seed=seed,
-            rig=rig,
-            render_config=config,
-            workers=workers,
-            start=start,
-            every=every,
-            limit=limit,
-            overwrite=overwrite,
-            progress=not quiet,
-        )
-    except (FileExistsError, FileNotFoundError, ValueError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+    report = simulate(
+        scenario,
+        out,
+        frames=frames,
+        seed=seed,
+        rig=rig,
+        render_config=config,
+        workers=workers,
+        start=start,
+        every=every,
+        limit=limit,
+        overwrite=overwrite,
+        progress=not quiet,
+    )
     typer.echo(report.summary())
 
 
@@ -501,19 +530,22 @@ def _calib_paths(items: list[str], what: str) -> dict[str, list[Path]]:
     out: dict[str, list[Path]] = {}
     for item in items:
         if "=" not in item:
-            raise typer.BadParameter(f"{what}: expected CAMERA=PATH_OR_GLOB, got {item!r}")
+            raise ValueError(f"{what}: expected CAMERA=PATH_OR_GLOB, got {item!r}")
         name, pattern = item.split("=", 1)
         paths = sorted(Path(p) for p in _glob.glob(pattern)) or [Path(pattern)]
         missing = [str(p) for p in paths if not p.exists()]
         if missing:
-            raise typer.BadParameter(f"{what}: camera {name}: no such file {missing[0]}")
+            raise ValueError(f"{what}: camera {name}: no such file {missing[0]}")
         out.setdefault(name, []).extend(paths)
     return out
 
 
-def _calib_fail(e: Exception) -> None:
-    typer.echo(f"error: {e}", err=True)
-    raise typer.Exit(2) from None
+def _squares(text: str) -> tuple[int, int]:
+    """``--squares 22x15`` as (22, 15)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"--squares must be COLUMNSxROWS, e.g. 22x15, got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 @calibrate_app.command("board")
@@ -537,24 +569,21 @@ def calibrate_board_cmd(
     """
     from calibration.boards import Board, render_printable
 
-    try:
-        if from_file is not None:
-            board = Board.load(from_file)
-        else:
-            sx, sy = (int(v) for v in squares.lower().split("x"))
-            board = Board(
-                squares=(sx, sy),
-                square_m=square_mm * 1e-3,
-                type=board_type,
-                marker_m=marker_mm * 1e-3 if board_type == "charuco" else None,
-                dictionary=dictionary,
-                legacy_pattern=legacy,
-                name=name or out.name,
-            )
-        board.save(out.with_suffix(".yaml"))
-        png, pdf = render_printable(board, out, dpi=dpi)
-    except ValueError as e:
-        _calib_fail(e)
+    if from_file is not None:
+        board = Board.load(from_file)
+    else:
+        sx, sy = _squares(squares)
+        board = Board(
+            squares=(sx, sy),
+            square_m=square_mm * 1e-3,
+            type=board_type,
+            marker_m=marker_mm * 1e-3 if board_type == "charuco" else None,
+            dictionary=dictionary,
+            legacy_pattern=legacy,
+            name=name or out.name,
+        )
+    board.save(out.with_suffix(".yaml"))
+    png, pdf = render_printable(board, out, dpi=dpi)
     typer.echo(f"{board.describe()}\nwrote {out.with_suffix('.yaml')}, {png}, {pdf}")
 
 
@@ -586,19 +615,16 @@ def calibrate_intrinsics_cmd(
     from calibration.boards import Board
     from calibration.intrinsics import calibrate_images
 
-    try:
-        res = calibrate_images(
-            list(images),
-            Board.load(board_file),
-            camera,
-            half_window_px=window,
-            model=model,
-            fix_aspect_ratio=fix_aspect,
-            reject_factor=reject_factor or None,
-            min_views=min_views,
-        )
-    except ValueError as e:
-        _calib_fail(e)
+    res = calibrate_images(
+        list(images),
+        Board.load(board_file),
+        camera,
+        half_window_px=window,
+        model=model,
+        fix_aspect_ratio=fix_aspect,
+        reject_factor=reject_factor or None,
+        min_views=min_views,
+    )
     res.save(out)
     typer.echo(res.summary())
     typer.echo(f"wrote {out}")
@@ -645,38 +671,37 @@ def calibrate_rig_cmd(
     from calibration.intrinsics import IntrinsicsResult, detect
 
     if bool(origin) == bool(views):
-        raise typer.BadParameter("give either --origin (procedure a) or --views (procedure b)")
-    try:
-        intr = {
-            n: IntrinsicsResult.load(p[0])
-            for n, p in _calib_paths(intrinsics, "--intrinsics").items()
-        }
-        board = Board.load(board_file)
-        T_wb = None
-        if board_pose is not None:
-            T_wb = np.asarray(yaml.safe_load(board_pose.read_text())["T_world_board"], dtype=float)
-            if T_wb.shape != (4, 4):
-                raise ValueError(f"{board_pose}: T_world_board must be 4x4")
-        if origin:
-            dets = {}
-            for n, paths in _calib_paths(origin, "--origin").items():
-                d, why = detect(board, paths[0], str(paths[0]))
-                if d is None:
-                    raise ValueError(f"camera {n}: no board in {paths[0]}: {why}")
-                dets[n] = d
-            missing = set(intr) - set(dets)
-            if missing:
-                raise ValueError(f"no --origin image for cameras {sorted(missing)}")
-            rc = extrinsics_from_origin_board(intr, dets, board, T_wb)
-        else:
-            ims = _calib_paths(views, "--views")
-            missing = set(intr) - set(ims)
-            if missing:
-                raise ValueError(f"no --views for cameras {sorted(missing)}")
-            dets, _why = detect_synchronised(board, {n: ims[n] for n in intr}, intr)
-            rc = extrinsics_from_views(intr, dets, board, reference_view, T_wb)
-    except (ValueError, KeyError) as e:
-        _calib_fail(e)
+        raise ValueError("give either --origin (procedure a) or --views (procedure b)")
+    intr = {
+        n: IntrinsicsResult.load(p[0]) for n, p in _calib_paths(intrinsics, "--intrinsics").items()
+    }
+    board = Board.load(board_file)
+    T_wb = None
+    if board_pose is not None:
+        pose = yaml.safe_load(board_pose.read_text())
+        if not isinstance(pose, dict) or "T_world_board" not in pose:
+            raise ValueError(f"{board_pose}: no T_world_board (4x4, m)")
+        T_wb = np.asarray(pose["T_world_board"], dtype=float)
+        if T_wb.shape != (4, 4):
+            raise ValueError(f"{board_pose}: T_world_board must be 4x4")
+    if origin:
+        dets = {}
+        for n, paths in _calib_paths(origin, "--origin").items():
+            d, why = detect(board, paths[0], str(paths[0]))
+            if d is None:
+                raise ValueError(f"camera {n}: no board in {paths[0]}: {why}")
+            dets[n] = d
+        missing = set(intr) - set(dets)
+        if missing:
+            raise ValueError(f"no --origin image for cameras {sorted(missing)}")
+        rc = extrinsics_from_origin_board(intr, dets, board, T_wb)
+    else:
+        ims = _calib_paths(views, "--views")
+        missing = set(intr) - set(ims)
+        if missing:
+            raise ValueError(f"no --views for cameras {sorted(missing)}")
+        dets, _why = detect_synchronised(board, {n: ims[n] for n in intr}, intr)
+        rc = extrinsics_from_views(intr, dets, board, reference_view, T_wb)
     rc.save(out)
     for n, cam in rc.rig.cameras.items():
         c = cam.center_world * 1e3
@@ -712,10 +737,7 @@ def calibrate_report_cmd(
 
     th = Thresholds(intrinsic_rms_px=max_rms, extrinsic_rms_px=max_rms, min_views=min_views,
                     coverage=min_coverage)  # fmt: skip
-    try:
-        typer.echo(f"wrote {write_report(rig, th)}")
-    except ValueError as e:
-        _calib_fail(e)
+    typer.echo(f"wrote {write_report(rig, th)}")
 
 
 @calibrate_app.command("check")
@@ -745,12 +767,7 @@ def calibrate_check_cmd(
     from calibration.check import CheckThresholds, check_images
 
     th = CheckThresholds(max_rms, max_rms, max_distance_rms_mm, max_distance_mm)
-    try:
-        res = check_images(
-            Rig.load(rig), Board.load(board_file), _calib_paths(images, "IMAGES"), th
-        )
-    except ValueError as e:
-        _calib_fail(e)
+    res = check_images(Rig.load(rig), Board.load(board_file), _calib_paths(images, "IMAGES"), th)
     res.save(out or rig.with_name(rig.stem + ".check.json"))
     typer.echo(res.summary())
     if not res.passed:

@@ -544,3 +544,73 @@ def test_replay_of_a_good_run_still_works(good_run, tmp_path):
     res = _cli("replay", str(good_run / "run.mcap"), "--out", str(tmp_path / "r"))
     assert res.exit_code == 0, (res.output, res.exception)
     assert (tmp_path / "r" / "results.csv").is_file()
+
+
+# ------------------------------------------------------------------ one error convention
+
+# Bad input to every command: exit code 2 and one line "error: ..." on stderr (the same
+# handler for library errors and for click's own parameter checks), nothing on stdout.
+# {missing}: a path that does not exist; {taken}: a folder that already holds a file.
+BAD_INPUT = [
+    ["nonsense"],
+    ["config", "{missing}"],
+    ["version", "extra"],
+    ["run", "{missing}", "--out", "{tmp}/run"],
+    ["identify", "{missing}", "--out", "{tmp}/c.yaml"],
+    ["identify", "{missing}", "--out", "{tmp}/c.yaml", "--source", "sideways"],
+    ["identify", "{missing}", "--out", "{tmp}/c.yaml", "--delay", "soon"],
+    ["identify", "{missing}", "--out", "{tmp}/c.yaml", "--links", "0"],
+    ["report", "{missing}"],
+    ["batch", "{missing}", "--out", "{tmp}/batch"],
+    ["replay", "{missing}", "--out", "{tmp}/replay"],
+    ["serve", "{missing}", "--wait", "0", "--port", "0"],
+    ["simulate", "spiral", "--out", "{tmp}/sim"],
+    ["simulate", "constant-curvature", "--out", "{taken}", "-q"],
+    ["simulate", "constant-curvature", "--out", "{tmp}/sim", "--frames", "0"],
+    ["import", "--out", "{tmp}/imp", "--rig", "{missing}", "--catheter", "{missing}"],
+    ["live", "--out", "{tmp}/live", "--loop", "0"],
+    ["validate", "prbm", "--out", "{tmp}/vp", "--recording", "{missing}", "-q"],
+    ["validate", "vision", "--out", "{tmp}/vv", "--config", "{missing}", "-q"],
+    ["validate", "imaging", "--out", "{tmp}/vi", "--frames", "0"],
+    ["calibrate", "board", "{tmp}/board", "--from", "{missing}"],
+    ["calibrate", "board", "{tmp}/board", "--squares", "22by15"],
+    ["calibrate", "intrinsics", "{missing}", "--board", "{missing}", "--camera", "top",
+     "--out", "{tmp}/t.yaml"],
+    ["calibrate", "rig", "-i", "top={missing}", "--board", "{missing}", "--out", "{tmp}/r.yaml"],
+    ["calibrate", "rig", "-i", "top={missing}", "--board", "{missing}", "--views",
+     "top={missing}", "--out", "{tmp}/r.yaml"],
+    ["calibrate", "report", "{missing}"],
+    ["calibrate", "check", "{missing}", "top={missing}", "--board", "{missing}"],
+]  # fmt: skip
+
+
+def _command_paths(group, prefix=()):
+    """Every leaf command of the CLI as its words, e.g. ("calibrate", "rig")."""
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):  # a group (typer carries its own click)
+            yield from _command_paths(cmd, (*prefix, name))
+        else:
+            yield (*prefix, name)
+
+
+def test_every_command_has_a_bad_input_case():
+    import typer
+
+    commands = set(_command_paths(typer.main.get_command(app)))
+    covered = {tuple(a[:2]) if a[0] in ("calibrate", "validate") else (a[0],) for a in BAD_INPUT}
+    assert commands - covered == set(), "add their bad input to BAD_INPUT"
+
+
+@pytest.mark.parametrize("args", BAD_INPUT, ids=lambda a: " ".join(a[:3]))
+def test_bad_input_is_exit_code_2_and_one_line(tmp_path, args):
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "mine.txt").write_text("keep me\n")
+    words = [a.format(missing=tmp_path / "not_there", tmp=tmp_path, taken=tmp_path / "taken")
+             for a in args]  # fmt: skip
+    res = _cli(*words)
+    assert res.exit_code == 2, (res.exit_code, res.output, res.exception)
+    assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert res.stdout.strip() == "", res.stdout
+    assert (tmp_path / "taken" / "mine.txt").read_text() == "keep me\n"

@@ -196,7 +196,7 @@ def test_cli_simulate(tmp_path):
     res = CliRunner().invoke(app, ["simulate", "spiral", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0
     res = CliRunner().invoke(app, ["simulate", "constant-curvature", "--out", str(out), "-q"])
-    assert res.exit_code == 1 and "exists" in res.output and "--overwrite" in res.output
+    assert res.exit_code == 2 and "exists" in res.output and "--overwrite" in res.output
 
 
 def test_scenes_must_stay_in_view():
