@@ -502,6 +502,20 @@ def test_pairing_mutual_nearest_with_jitter_and_a_drop():
     assert p.unpaired[0].reason == "its nearest frame of 'side' (3) is nearer to frame 3 of 'top'"
 
 
+def test_pairing_three_cameras_one_drops():
+    """A third camera without the frame at 0.2 s: that instant is no frame set, and the two
+    cameras that did see it report why."""
+    t = np.arange(5) * 100_000_000
+    p = pair_frames({"top": t, "side": t + 1_000_000, "front": np.delete(t, 2) - 1_000_000})
+    assert p.indices["top"].tolist() == [0, 1, 3, 4]
+    assert p.indices["side"].tolist() == [0, 1, 3, 4]
+    assert p.indices["front"].tolist() == [0, 1, 2, 3]
+    assert [(u.camera, u.index) for u in p.unpaired] == [("top", 2), ("side", 2)]
+    assert "no frame of 'front' within" in p.unpaired[0].reason
+    assert p.unpaired[1].reason == "its partner 2 of 'top' has no partner in another camera"
+    np.testing.assert_array_equal(p.t_ns, t[[0, 1, 3, 4]])  # the mean of +1 ms, 0, -1 ms
+
+
 def test_camera_drops_a_frame_partner_reported_unpaired(small_rig, tmp_path):
     """Side drops the frame at 0.3 s: top's frame 3 is unpaired (console, dry run, meta) and
     every frame of the recording holds the images taken together."""

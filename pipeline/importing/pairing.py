@@ -144,7 +144,7 @@ def pair_frames(times_ns: dict[str, np.ndarray], tolerance_ns: int | None = None
             elif abs(d) > tol:
                 reason = f"no frame of {ref!r} within ±{_fmt_s(tol)} (nearest at {_fmt_s(d)})"
             else:
-                reason = f"its nearest frame of {ref!r} ({i}) is paired with a nearer one"
+                reason = f"its nearest frame of {ref!r} ({i}) has a nearer frame of {cam!r}"
             unpaired.append(Unpaired(cam, int(j), int(t_cam[j]), reason))
     unpaired.sort(key=lambda u: (u.t_ns, cams.index(u.camera)))
     return Pairing(cams, indices, t_set.astype(np.int64), tol, unpaired)
