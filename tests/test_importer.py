@@ -475,6 +475,35 @@ def test_times_from_names_and_natural_order(small_rig, tmp_path):
     )
 
 
+def test_real_stereo_jpegs_times_from_frame_numbers(tmp_path):
+    """OpenCV's stereo sample (../shared/data: left01..14.jpg, right01..14.jpg, no 10), times
+    from the numbers in the names at 2 frames/s: 13 pairs, left01 with right01 and so on."""
+    data = ROOT.parent / "shared" / "data" / "calibration" / "opencv_stereo"
+    rig = yaml.safe_load((SAMPLE / "rig.yaml").read_text())
+    for cam in rig["cameras"].values():
+        cam["image_size"] = [640, 480]
+    Rig.from_dict(rig).save(tmp_path / "rig.yaml")
+    path, plan = run_import(
+        ImportOptions(
+            out=tmp_path / "rec",
+            rig=tmp_path / "rig.yaml",
+            catheter=SAMPLE,
+            images={"top": str(data / "left*.jpg"), "side": str(data / "right*.jpg")},
+            name_pattern=r"(?P<frame>\d+)\.jpg$",
+            fps=2.0,
+        )
+    )
+    numbers = [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14]
+    np.testing.assert_array_equal(plan.pairing.t_ns, [n * 500_000_000 for n in numbers])
+    assert plan.pairing.unpaired == []
+    rec, images = _imported(path)
+    assert rec.frame_numbers.tolist() == list(range(13))
+    for k, n in enumerate(numbers):
+        for cam, side in (("top", "left"), ("side", "right")):
+            want = cv2.imread(str(data / f"{side}{n:02d}.jpg"), cv2.IMREAD_GRAYSCALE)
+            np.testing.assert_array_equal(images[k, cam], want)
+
+
 # ---------------------------------------------------------------------------------------------
 # pairing
 
