@@ -637,6 +637,23 @@ def test_odd_field_csv_columns_units_offset(tmp_path):
         read_field_log(q, "0,1,2,3")
 
 
+def test_field_log_with_iso_times_on_the_creation_time_clock(tmp_path):
+    """ISO 8601 times (a zone, or none = UTC) are Unix time in exact ns: the clock of
+    --video-clock creation-time."""
+    p = tmp_path / "iso.csv"
+    p.write_text(
+        "when\tbx\tby\tbz\n"
+        "2024-05-01T10:00:00.000000001Z\t1\t2\t3\n"
+        "2024-05-01T12:00:00.5+02:00\t1\t2\t5\n"
+        "2024-05-01 10:00:01\t1\t2\t7\n"
+    )
+    log = read_field_log(p, "when,bx,by,bz", field_unit="mT", time_unit="ms")
+    t0 = 1_714_557_600 * 10**9  # 2024-05-01T10:00:00Z
+    np.testing.assert_array_equal(log.t_ns, [t0 + 1, t0 + 500_000_000, t0 + 10**9])
+    B, _, _ = log.at(np.array([t0 + 750_000_000]), max_gap_ns=10**9)
+    np.testing.assert_allclose(B[0], [1e-3, 2e-3, 6e-3])
+
+
 def test_field_log_starts_late_and_has_a_gap(small_rig, tmp_path):
     """Frames at 0..0.9 s; the log (mT, ns, with force columns) starts at 0.25 s and stops
     between 0.55 and 0.75 s: frames 0-2 and 6-7 keep their images and get NaN fields."""

@@ -4,10 +4,12 @@ The log is whatever the coil controller wrote: any column order, with or without
 comma / semicolon / tab / whitespace separated, lines starting with ``#`` ignored. The
 columns are named by ``t,bx,by,bz`` (optionally ``,fx,fy,fz``, the gradient force on the
 magnet in N), each a header name or a 0-based index. Times are exact integers in ns after
-the unit conversion (``decimal``), so a log in ns or in s with many digits loses nothing.
+the unit conversion (``decimal``), so a log in ns or in s with many digits loses nothing;
+an ISO 8601 time (``2024-05-01T10:00:00.25Z``, no zone = UTC) is read as Unix time.
 
 Interpolation is linear between the two samples around a frame's time (the field is a
-commanded, smooth signal; the thesis' PRBM takes it per frame, eq. 2.30). A frame before the
+commanded, smooth signal; the thesis' PRBM takes the field b of each frame in its joint
+torques, eq. 2.32). A frame before the
 first sample, after the last one, or between two samples further apart than ``max_gap_ns``
 gets a NaN field: vision runs on it, the model-based estimators skip it.
 """
@@ -15,8 +17,10 @@ gets a NaN field: vision runs on it, the model-based estimators skip it.
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import decimal
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,14 +38,36 @@ def time_unit_ns(unit: str, what: str = "time unit") -> int:
     return TIME_UNITS_NS[unit]
 
 
+_ISO = re.compile(
+    r"(\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}:\d{2})(\.\d+)?(Z|[+-]\d{2}:?\d{2})?", re.ASCII
+)
+_EPOCH = _dt.datetime(1970, 1, 1, tzinfo=_dt.UTC)
+
+
+def iso_to_ns(text: str) -> int | None:
+    """An ISO 8601 date and time (``2024-05-01T10:00:00.123456789Z``; no zone = UTC) as Unix
+    time in exact integer ns, or None if ``text`` is not one."""
+    m = _ISO.fullmatch(text.strip())
+    if m is None:
+        return None
+    zone = m.group(3) or "+00:00"
+    when = _dt.datetime.fromisoformat(m.group(1).replace(" ", "T") + zone.replace("Z", "+00:00"))
+    whole = (when - _EPOCH) // _dt.timedelta(seconds=1)
+    frac = decimal.Decimal(m.group(2) or "0") * 10**9
+    return whole * 10**9 + int(frac.to_integral_value(rounding=decimal.ROUND_HALF_EVEN))
+
+
 def to_ns(text: str, unit_ns: int) -> int:
-    """A time given as text in a unit of ``unit_ns`` ns, as exact integer ns (ValueError if
-    not a finite number)."""
+    """A time given as text, in a unit of ``unit_ns`` ns or as an ISO 8601 date and time
+    (then Unix time, whatever the unit), as exact integer ns (ValueError if neither)."""
     text = text.strip()
     try:
         return int(text) * unit_ns
     except ValueError:
         pass
+    iso = iso_to_ns(text)
+    if iso is not None:
+        return iso
     try:
         d = decimal.Decimal(text)
     except decimal.InvalidOperation:
@@ -81,7 +107,7 @@ def read_table(
     if header_test is None:
 
         def header_test(cells):
-            return any(not _is_number(c) for c in cells if c != "")
+            return any(not is_value(c) for c in cells if c != "")
 
     if header_test(rows[0][1]):
         header = rows[0][1]
@@ -93,12 +119,13 @@ def read_table(
     return header, rows
 
 
-def _is_number(text: str) -> bool:
+def is_value(text: str) -> bool:
+    """A number or an ISO 8601 time (a data cell, not a column name)."""
     try:
         float(text)
         return True
     except ValueError:
-        return False
+        return iso_to_ns(text) is not None
 
 
 def parse_columns(spec: str, header: list[str] | None, path: Path) -> dict[str, int]:

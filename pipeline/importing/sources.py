@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.importing.fieldlog import _is_number, read_table, time_unit_ns, to_ns
+from pipeline.importing.fieldlog import is_value, read_table, time_unit_ns, to_ns
 
 VIDEO_CLOCKS = ("first-frame", "container", "creation-time")
 # Bayer patterns named as GenICam does (BayerRG8: the first row starts R, G; 2x2 tile RGGB).
@@ -276,8 +276,8 @@ class ImageCamera:
     @staticmethod
     def _times_from_csv(files: list[Path], path: Path, unit_ns: int):
         # file names are text: the header is a first row without any number
-        header, rows = read_table(path, lambda cells: not any(_is_number(c) for c in cells))
-        fcol, tcol = (0, 1) if len(rows[0][1]) < 2 or _is_number(rows[0][1][1]) else (1, 0)
+        header, rows = read_table(path, lambda cells: not any(is_value(c) for c in cells))
+        fcol, tcol = (0, 1) if len(rows[0][1]) < 2 or is_value(rows[0][1][1]) else (1, 0)
         if header is not None:
             low = [h.lower() for h in header]
             fcol = next(
