@@ -489,6 +489,12 @@ def simulate_cmd(
     noise: float | None = typer.Option(None, "--noise", min=0.0, help="read noise (grey levels)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing OUT"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+    image_format: str = typer.Option(
+        "mcap",
+        "--format",
+        help="images in one recording.mcap (raw, lz4: ~10x faster to read, ~2.5x larger) "
+        "or 'png' files",
+    ),
 ) -> None:
     """Simulate one of the thesis' protocols and write it as a recording folder with truth.
 
@@ -504,6 +510,8 @@ def simulate_cmd(
 
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
+    if image_format not in ("mcap", "png"):
+        raise ValueError(f"--format must be 'mcap' or 'png', got {image_format!r}")
     config = RenderConfig() if noise is None else replace(RenderConfig(), noise_read_dn=noise)
     report = simulate(
         scenario,
@@ -518,6 +526,7 @@ def simulate_cmd(
         limit=limit,
         overwrite=overwrite,
         progress=not quiet,
+        image_format=image_format,
     )
     typer.echo(report.summary())
 

@@ -7,6 +7,8 @@ reader and writer share. ``recordings/README.md`` documents every key.
   frames.csv            frame,t_ns,B_x,B_y,B_z[,optional columns...]
   images/{frame:06d}_{camera}.png         8- or 16-bit, grey or BGR
   images/background_{camera}.png          optional: the scene without the catheter
+  recording.mcap                          instead of images/ and truth/masks/ PNGs, when
+                                          recording.yaml says images_mcap: recording.mcap
   truth.npz                               optional (synthetic): centreline, tip, acting field
   truth/masks/{frame:06d}_{camera}.png    optional: exact silhouettes, 1-bit PNG
 ```
@@ -27,6 +29,11 @@ IMAGE_PATTERN = "images/{frame:06d}_{camera}.png"
 BACKGROUND_PATTERN = "images/background_{camera}.png"
 MASK_PATTERN = "truth/masks/{frame:06d}_{camera}.png"
 TRUTH_FILE = "truth.npz"
+# recording.yaml key naming the MCAP file that holds the images and masks instead of PNG files
+# (pipeline/recording/mcap_images.py); the writer's ``image_format="mcap"``
+IMAGES_MCAP_KEY = "images_mcap"
+IMAGES_MCAP_FILE = "recording.mcap"
+IMAGE_FORMATS = ("png", "mcap")
 
 # base +z (insertion axis) = world +x, base y = world y, base x = world -z (DESIGN.md)
 DEFAULT_T_WORLD_BASE = np.array(

@@ -23,13 +23,14 @@ from pipeline.recording.folder_layout import (
     BACKGROUND_PATTERN,
     BASE_COLUMNS,
     DEFAULT_T_WORLD_BASE,
-    GRADIENT_FORCE_COLUMNS,
     IMAGE_PATTERN,
+    IMAGES_MCAP_KEY,
     MASK_PATTERN,
     TRUTH_FILE,
     check_format,
     check_pose,
 )
+from pipeline.recording.mcap_images import McapImageStore, image_topic, mask_topic
 from pipeline.types import Frame, FrameTruth
 
 
@@ -125,6 +126,13 @@ class FolderRecording:
         g = meta.get("gravity_world")
         self.gravity_world = None if g is None else np.asarray(g, dtype=np.float64).reshape(3)
         self.image_pattern = str(meta.get("image_pattern", IMAGE_PATTERN))
+        # images (and masks) in one MCAP file beside recording.yaml instead of PNG files
+        self.image_store: McapImageStore | None = None
+        if meta.get(IMAGES_MCAP_KEY) is not None:
+            store = path / str(meta[IMAGES_MCAP_KEY])
+            if not store.is_file():
+                raise ValueError(f"{src}: {IMAGES_MCAP_KEY}: {store.name} is missing")
+            self.image_store = McapImageStore(store)
         self._read_frames_csv(path / "frames.csv")
         self._truth: dict | None = None
         self._backgrounds: dict[str, np.ndarray | None] = {}
@@ -201,23 +209,11 @@ class FolderRecording:
         self._extra = data[:, 3:]
         # per-frame problems found without touching images
         self._bad: dict[int, str] = {}
-        # The run loop takes F_x, F_y, F_z as the gradient force on the magnet (N) when all
-        # three are present; a NaN there would abort the PRBM, so it drops the frame instead.
-        force = [self.extra_columns.index(k) for k in GRADIENT_FORCE_COLUMNS if k in header]
-        force = force if len(force) == 3 else []
+        # The field is optional: an empty or non-finite field (or gradient force, F_x, F_y,
+        # F_z) is kept as NaN; the frame is tracked by vision and the model-based estimators
+        # skip it (pipeline/run.py).
         last = None
         for i in range(n):
-            if not np.all(np.isfinite(self.fields_world_T[i])):
-                self._bad[i] = (
-                    f"frame {frame[i]}: non-finite field {self.fields_world_T[i].tolist()}"
-                )
-                continue
-            if force and not np.all(np.isfinite(self._extra[i, force])):
-                self._bad[i] = (
-                    f"frame {frame[i]}: non-finite gradient force "
-                    f"{dict(zip(GRADIENT_FORCE_COLUMNS, self._extra[i, force].tolist(), strict=True))}"
-                )
-                continue
             if last is not None and t_ns[i] <= last:
                 self._bad[i] = (
                     f"frame {frame[i]}: timestamp {t_ns[i]} ns does not increase (previous {last} ns)"
@@ -231,6 +227,9 @@ class FolderRecording:
     def _check_rig_matches_images(self, src: str, probes: int = 3) -> None:
         """Every camera's image size (the background and the first ``probes`` frames, PNG
         headers only) must be the rig's; one odd frame is a per-frame drop, all odd an error."""
+        if self.image_store is not None:
+            self._check_store_matches_rig(src)
+            return
         for cam in self.cameras:
             w, h = self.rig.cameras[cam].image_size
             good = (i for i in range(len(self)) if i not in self._bad)
@@ -258,6 +257,57 @@ class FolderRecording:
                         f"{src}: camera {cam!r}: the images are {iw}x{ih} ({p.relative_to(self.path)}) "
                         f"but the rig's camera {cam!r} is {w}x{h}: is the rig the one of these images?"
                     )
+
+    def _check_store_matches_rig(self, src: str) -> None:
+        """As for PNG files: every camera has images, and the first frame's are the rig's size."""
+        store = self.image_store
+        name = store.path.name
+        have = store.cameras_with("image")
+        for cam in self.cameras:
+            if cam not in have:
+                raise ValueError(
+                    f"{src}: {name} holds no image of camera {cam!r} (topics: "
+                    f"{sorted(store.topics.values())}): do the camera names match?"
+                )
+        good = [i for i in range(len(self)) if i not in self._bad][:1]
+        if not good:
+            return
+        try:
+            first = store.read(int(self.t_ns[good[0]]), [image_topic(c) for c in self.cameras])
+        except ValueError:
+            return  # a damaged first frame is that frame's problem
+        for cam in self.cameras:
+            img = first.get(image_topic(cam))
+            w, h = self.rig.cameras[cam].image_size
+            if img is not None and img.shape[:2] != (h, w):
+                raise ValueError(
+                    f"{src}: camera {cam!r}: the images are {img.shape[1]}x{img.shape[0]} ({name}) "
+                    f"but the rig's camera {cam!r} is {w}x{h}: is the rig the one of these images?"
+                )
+
+    def _read_images(self, i: int, number: int) -> dict[str, np.ndarray]:
+        """The frame's image per camera, from the PNG files or the image store."""
+        images = {}
+        if self.image_store is None:
+            for cam in self.cameras:
+                what = f"{self.path.name}: frame {number} camera {cam!r}"
+                img = _read_image(self.image_path(i, cam), what)
+                self._check_size(img, cam, what)
+                images[cam] = img
+            return images
+        t = int(self.t_ns[i])
+        got = self.image_store.read(t, [image_topic(c) for c in self.cameras])
+        for cam in self.cameras:
+            what = f"{self.path.name}: frame {number} camera {cam!r}"
+            img = got.get(image_topic(cam))
+            if img is None:
+                damage = f" ({self.image_store.damage})" if self.image_store.damage else ""
+                raise ValueError(
+                    f"{what}: no image at t_ns={t} in {self.image_store.path.name}{damage}"
+                )
+            self._check_size(img, cam, what)
+            images[cam] = img
+        return images
 
     # -- protocol
     def __len__(self) -> int:
@@ -318,12 +368,7 @@ class FolderRecording:
         if i in self._bad:
             return self._dropped(number, t, field, extra, self._bad[i])
         try:
-            images = {}
-            for cam in self.cameras:
-                what = f"{self.path.name}: frame {number} camera {cam!r}"
-                img = _read_image(self.image_path(i, cam), what)
-                self._check_size(img, cam, what)
-                images[cam] = img
+            images = self._read_images(i, number)
             truth = self._frame_truth(i) if self.has_truth else None
         except ValueError as e:
             if self.on_bad_frame == "raise":
@@ -376,7 +421,19 @@ class FolderRecording:
     def _frame_truth(self, i: int) -> FrameTruth:
         t = self.truth_arrays()
         masks = None
-        if self.load_masks:
+        if self.load_masks and self.image_store is not None:
+            have = self.image_store.cameras_with("mask")
+            cams = [c for c in self.cameras if c in have]
+            got = self.image_store.read(int(self.t_ns[i]), [mask_topic(c) for c in cams])
+            found = {}
+            for cam in cams:
+                m = got.get(mask_topic(cam))
+                if m is not None:
+                    what = f"{self.path.name}: frame {self.frame_numbers[i]} mask {cam!r}"
+                    self._check_size(m, cam, what)
+                    found[cam] = m > 0
+            masks = found or None
+        elif self.load_masks:
             found = {}
             for cam in self.cameras:
                 p = self.mask_path(i, cam)

@@ -22,11 +22,15 @@ from pipeline.recording.folder_layout import (
     BASE_COLUMNS,
     DEFAULT_T_WORLD_BASE,
     FORMAT_STRING,
+    IMAGE_FORMATS,
     IMAGE_PATTERN,
+    IMAGES_MCAP_FILE,
+    IMAGES_MCAP_KEY,
     MASK_PATTERN,
     TRUTH_FILE,
     check_pose,
 )
+from pipeline.recording.mcap_images import McapImageWriter
 from pipeline.types import Catheter, Frame, FrameTruth
 
 
@@ -65,6 +69,10 @@ class RecordingWriter:
     Images may be written by other processes straight into :meth:`image_path` /
     :meth:`mask_path` (the temporary folder); :meth:`add_frame` records the frame's row.
 
+    ``image_format="mcap"`` stores the images and masks in ``recording.mcap`` (raw pixels in
+    lz4 chunks, :mod:`pipeline.recording.mcap_images`) instead of PNG files: ~10x faster to
+    read, ~2.5x larger. Then every frame's images go through :meth:`add_frame`, in order.
+
     Example::
 
         with RecordingWriter(out, rig=rig, catheter=cat, frame_rate_hz=10) as w:
@@ -88,8 +96,12 @@ class RecordingWriter:
         meta: Mapping | None = None,
         overwrite: bool = False,
         png_compression: int = 6,
+        image_format: str = "png",
     ):
         self.path = Path(path)
+        if image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+        self.image_format = image_format
         if self.path.exists() and not overwrite:
             raise FileExistsError(
                 f"{self.path} exists (replace it with --overwrite, or overwrite=True)"
@@ -123,15 +135,29 @@ class RecordingWriter:
         self._truth_extra: dict[str, np.ndarray] = {}
         self._s_m: np.ndarray | None = None
         self._closed = False
+        self._store: McapImageWriter | None = None
+        if image_format == "mcap":
+            self._store = McapImageWriter(
+                self.tmp / IMAGES_MCAP_FILE, rig, self.cameras, self.T_world_base
+            )
 
     # -- paths inside the temporary folder
     def image_path(self, frame: int, camera: str) -> Path:
+        self._png_only("image_path")
         return self.tmp / IMAGE_PATTERN.format(frame=int(frame), camera=camera)
 
     def mask_path(self, frame: int, camera: str) -> Path:
+        self._png_only("mask_path")
         p = self.tmp / MASK_PATTERN.format(frame=int(frame), camera=camera)
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
+
+    def _png_only(self, what: str) -> None:
+        if self._store is not None:
+            raise ValueError(
+                f"{what}: image_format='mcap' keeps images in {IMAGES_MCAP_FILE}; "
+                "give them to add_frame(images=..., masks=...)"
+            )
 
     def _check_image(self, camera: str, image: np.ndarray, what: str) -> None:
         if camera not in self.cameras:
@@ -160,9 +186,10 @@ class RecordingWriter:
         truth: FrameTruth | None = None,
     ) -> None:
         """Record frame ``frame`` (its number) at ``t_ns``; write its images/masks if given."""
+        # A field that is not known (NaN) is written as empty columns: vision only there.
         b = np.asarray(field_world_T, dtype=np.float64).reshape(3)
-        if not np.all(np.isfinite(b)):
-            raise ValueError(f"frame {frame}: non-finite field {b.tolist()}")
+        if np.any(np.isinf(b)) or (np.isnan(b).any() and not np.isnan(b).all()):
+            raise ValueError(f"frame {frame}: the field is all finite or all NaN, got {b.tolist()}")
         if self._rows and int(t_ns) <= self._rows[-1][1]:
             raise ValueError(f"frame {frame}: timestamp {t_ns} ns does not increase")
         if self._rows and int(frame) <= self._rows[-1][0]:
@@ -170,18 +197,28 @@ class RecordingWriter:
         for k in extra or {}:
             if k not in self.extra_columns:
                 self.extra_columns.append(k)
+        truth_masks = (truth.masks or {}) if truth is not None else {}
+        masks = {**truth_masks, **(masks or {})}
         for cam, img in (images or {}).items():
             self._check_image(cam, img, f"frame {frame}")
-            write_png(self.image_path(frame, cam), img, self.png)
-        for cam, m in (masks or {}).items():
+        for cam, m in masks.items():
             self._check_image(cam, np.asarray(m, np.uint8), f"frame {frame} mask")
-            write_mask_png(self.mask_path(frame, cam), m)
+        if self._store is not None:
+            missing = [c for c in self.cameras if c not in (images or {})]
+            if missing:
+                raise ValueError(
+                    f"frame {frame}: image_format='mcap' needs every camera's image in "
+                    f"add_frame; missing {missing}"
+                )
+            self._store.write(t_ns, images, masks, frame=int(frame), field_world_T=b)
+        else:
+            for cam, img in (images or {}).items():
+                write_png(self.image_path(frame, cam), img, self.png)
+            for cam, m in masks.items():
+                write_mask_png(self.mask_path(frame, cam), m)
         self._rows.append((int(frame), int(t_ns), b, dict(extra or {})))
         if truth is not None:
             self.add_truth(frame, truth.centerline_world, truth.tip_world, truth.field_acting_world)
-            if truth.masks:
-                for cam, m in truth.masks.items():
-                    write_mask_png(self.mask_path(frame, cam), m)
 
     def add_truth(self, frame: int, centerline_world, tip_world, field_acting_world) -> None:
         c = np.asarray(centerline_world, dtype=np.float64)
@@ -208,7 +245,7 @@ class RecordingWriter:
         w.writerow([*BASE_COLUMNS, *self.extra_columns])
         for frame, t, b, extra in self._rows:
             vals = ["" if k not in extra else repr(float(extra[k])) for k in self.extra_columns]
-            w.writerow([frame, t, *(repr(float(x)) for x in b), *vals])
+            w.writerow([frame, t, *(repr(float(x)) if np.isfinite(x) else "" for x in b), *vals])
         return buf.getvalue()
 
     def _recording_yaml(self) -> str:
@@ -232,9 +269,12 @@ class RecordingWriter:
         if self.gravity_world is not None:
             doc["gravity_world"] = self.gravity_world
         if self._truth:
-            doc["truth"] = {"file": TRUTH_FILE, "masks": MASK_PATTERN}
+            masks = f"{IMAGES_MCAP_FILE}: /<camera>/mask" if self._store else MASK_PATTERN
+            doc["truth"] = {"file": TRUTH_FILE, "masks": masks}
         doc.update(self.meta)
         doc["rig"] = rig
+        if self._store is not None:
+            doc[IMAGES_MCAP_KEY] = IMAGES_MCAP_FILE
         return yaml.safe_dump(_plain(doc), sort_keys=False, default_flow_style=None, width=100)
 
     def _write_truth(self) -> None:
@@ -263,10 +303,13 @@ class RecordingWriter:
         try:
             if not self._rows:
                 raise ValueError("a recording needs at least one frame")
-            for frame, *_ in self._rows:
-                for cam in self.cameras:
-                    if not self.image_path(frame, cam).is_file():
-                        raise ValueError(f"frame {frame} camera {cam!r}: no image was written")
+            if self._store is not None:
+                self._store.close()  # add_frame made sure that every frame has its images
+            else:
+                for frame, *_ in self._rows:
+                    for cam in self.cameras:
+                        if not self.image_path(frame, cam).is_file():
+                            raise ValueError(f"frame {frame} camera {cam!r}: no image was written")
             atomic_write_text(self.tmp / "frames.csv", self._frames_csv())
             if self._truth:
                 self._write_truth()
@@ -279,6 +322,8 @@ class RecordingWriter:
         return self.path
 
     def abort(self) -> None:
+        if self._store is not None:
+            self._store.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
         self._closed = True
 
@@ -353,3 +398,56 @@ def write_recording(
                 truth=fr.truth,
             )
     return w.path
+
+
+# recording.yaml keys that describe the files themselves; the others (catheter, cameras,
+# ``simulation:``, ...) are copied verbatim, so that the copy reads back the same values
+_FILE_KEYS = {"format", "frames", "truth", "rig", "image_pattern", IMAGES_MCAP_KEY}
+
+
+def convert_recording(src, path, *, image_format: str = "mcap", overwrite: bool = False) -> Path:
+    """Copy the recording folder ``src`` (a path or an open ``FolderRecording``) to ``path``
+    with its images stored as ``image_format``: the same frames, times, fields, extra columns,
+    truth (every array of truth.npz), masks, backgrounds and recording.yaml keys.
+
+    Example: ``convert_recording("runs/sims/helix", "runs/sims/helix_fast")`` (PNG -> MCAP).
+    """
+    from pipeline.recording.folder_reader import FolderRecording
+
+    rec = src if isinstance(src, FolderRecording) else FolderRecording(src, on_bad_frame="raise")
+    w = RecordingWriter(
+        path,
+        rig=rec.rig,
+        catheter=rec.catheter,
+        frame_rate_hz=rec.frame_rate_hz,
+        T_world_base=rec.T_world_base,
+        cameras=rec.cameras,
+        name=rec.name,
+        source=rec.source,
+        gravity_world=rec.gravity_world,
+        extra_columns=rec.extra_columns,
+        meta={k: v for k, v in rec.meta.items() if k not in _FILE_KEYS},
+        rig_mode="copy" if isinstance(rec.meta.get("rig"), str) else "inline",
+        overwrite=overwrite,
+        image_format=image_format,
+    )
+    try:
+        for cam in rec.cameras:
+            bg = rec.background(cam)
+            if bg is not None:
+                w.write_background(cam, bg)
+        for i in range(len(rec)):
+            fr = rec.frame(i)
+            w.add_frame(fr.index, fr.t_ns, fr.field_world_T, extra=fr.extra, images=fr.images,
+                        masks=fr.truth.masks if fr.truth is not None else None)  # fmt: skip
+        if rec.has_truth:
+            truth = rec.truth_arrays()
+            for i, number in enumerate(rec.frame_numbers):
+                w.add_truth(int(number), truth["centerline"][i], truth["tip"][i],
+                            truth["field_acting"][i])  # fmt: skip
+            own = ("frame", "centerline", "tip", "field_acting")
+            w.set_truth_extra(**{k: v for k, v in truth.items() if k not in own})
+        return w.close()
+    except BaseException:
+        w.abort()
+        raise

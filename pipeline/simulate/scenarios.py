@@ -532,11 +532,13 @@ def _init_worker(rig_dict, catheter, config, seed, cameras, out_dir):
 
     rig = Rig.from_dict(rig_dict)
     _WORKER["renderer"] = Renderer(rig, catheter, config, seed=seed, cameras=cameras)
-    _WORKER["out"] = Path(out_dir)
+    # None: the main process stores the images (image_format="mcap": one file, in frame order)
+    _WORKER["out"] = None if out_dir is None else Path(out_dir)
     _WORKER["png"] = config.png_compression
 
 
-def _render_task(task) -> dict[str, float]:
+def _render_task(task) -> tuple[dict[str, float], dict | None, dict | None]:
+    """Render one frame; write its PNGs, or return its images and masks to store them."""
     from pipeline.recording.folder import (
         IMAGE_PATTERN,
         MASK_PATTERN,
@@ -551,12 +553,15 @@ def _render_task(task) -> dict[str, float]:
     t0 = time.perf_counter()
     rendered = r.render(centerline, s_m=s_m, tangents_world=tangents, frame_seed=int(frame))
     t1 = time.perf_counter()
+    timings = {"render_s": t1 - t0, "mask_s": rendered.timings_s["mask"]}
+    if out is None:
+        return {**timings, "write_s": 0.0}, dict(rendered.images), dict(rendered.masks)
     params = png_params(_WORKER["png"])
     for cam in r.cameras:
         write_png(out / IMAGE_PATTERN.format(frame=frame, camera=cam), rendered.images[cam], params)
         write_mask_png(out / MASK_PATTERN.format(frame=frame, camera=cam), rendered.masks[cam])
     t2 = time.perf_counter()
-    return {"render_s": t1 - t0, "mask_s": rendered.timings_s["mask"], "write_s": t2 - t1}
+    return {**timings, "write_s": t2 - t1}, None, None
 
 
 def _progress(iterable, enabled: bool, desc: str, total: int):
@@ -601,6 +606,7 @@ def simulate(
     rig_mode: str = "inline",
     scene: Scene | None = None,
     check_view: bool = True,
+    image_format: str = "png",
 ) -> SimulationReport:
     """Build scenario ``name``, render it with the rig and write the recording folder ``out``.
 
@@ -608,6 +614,9 @@ def simulate(
     of them, so the delay and warm starts are those of the full scenario). Frames render in
     ``workers`` processes; the folder appears atomically when everything is written.
     ``check_view`` refuses scenes that leave a camera's image (a custom rig or scene).
+    ``image_format="mcap"`` stores the images in one ``recording.mcap`` (fast to read, see
+    ``pipeline/recording/mcap_images.py``; ``cathtrack simulate`` writes it by default)
+    instead of PNG files.
     Example: ``simulate("bend-sweep", "runs/a2", seed=1)``.
     """
     import multiprocessing
@@ -650,22 +659,44 @@ def simulate(
         meta=meta,
         overwrite=overwrite,
         png_compression=config.png_compression,
+        image_format=image_format,
     )
     try:
         renderer = Renderer(rig, scene.catheter, config, seed=seed, cameras=cameras)
         for cam in cameras:
             writer.write_background(cam, renderer.background(cam))
-        writer.mask_path(int(scene.frame[0]), cameras[0])  # creates truth/masks/
+        png = image_format == "png"
+        if png:
+            writer.mask_path(int(scene.frame[0]), cameras[0])  # creates truth/masks/
         tasks = [
             (int(scene.frame[i]), scene.centerline_world[i], scene.s_m, scene.tangents_world[i])
             for i in range(len(scene))
         ]
-        init = (rig.to_dict(), scene.catheter, config, seed, cameras, str(writer.tmp))
+        init = (
+            rig.to_dict(),
+            scene.catheter,
+            config,
+            seed,
+            cameras,
+            str(writer.tmp) if png else None,
+        )
+        results = []
+
+        def store(rendered) -> None:
+            # frames come back in order (map): the writer records each as it arrives, so an
+            # MCAP store never holds more than the frames in flight
+            for i, (timing, images, masks) in enumerate(rendered):
+                results.append(timing)
+                f = int(scene.frame[i])
+                writer.add_frame(f, int(scene.t_ns[i]), scene.field_cmd_world_T[i],
+                                 images=images, masks=masks)  # fmt: skip
+                writer.add_truth(f, scene.centerline_world[i], scene.centerline_world[i, -1],
+                                 scene.field_acting_world_T[i])  # fmt: skip
+
         if workers <= 1:
             _init_worker(*init)
-            results = [
-                _render_task(t) for t in _progress(tasks, progress, f"{name}: render", len(tasks))
-            ]
+            it = map(_render_task, tasks)
+            store(_progress(it, progress, f"{name}: render", len(tasks)))
         else:
             # forkserver, not fork: a process that already runs OpenCV/Open3D/numba threads
             # (the run loop, validation) can deadlock in a forked child.
@@ -674,15 +705,7 @@ def simulate(
                 workers, mp_context=ctx, initializer=_init_worker, initargs=init
             ) as pool:
                 it = pool.map(_render_task, tasks, chunksize=2)
-                results = list(_progress(it, progress, f"{name}: render", len(tasks)))
-        for i in range(len(scene)):
-            writer.add_frame(int(scene.frame[i]), int(scene.t_ns[i]), scene.field_cmd_world_T[i])
-            writer.add_truth(
-                int(scene.frame[i]),
-                scene.centerline_world[i],
-                scene.centerline_world[i, -1],
-                scene.field_acting_world_T[i],
-            )
+                store(_progress(it, progress, f"{name}: render", len(tasks)))
         writer.set_truth_extra(
             s_m=scene.s_m,
             tangents=scene.tangents_world,

@@ -1,0 +1,278 @@
+"""Recording folders whose images live in ``recording.mcap`` (RawImage in lz4 chunks).
+
+References: the same frames written as PNG files (the folder format's own reader), the
+official protobuf decoder (mcap-protobuf-support) for our RawImage parser, the simulator's
+PNG output for its MCAP output, and `cathtrack run` on the PNG folder for the run's results.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from calibration import Camera, Rig
+from pipeline.cli import app
+from pipeline.logger.reader import iter_decoded
+from pipeline.recording import RecordingWriter, open_recording
+from pipeline.recording.folder_writer import convert_recording, write_recording
+from pipeline.recording.mcap_images import McapImageStore, raw_image_array
+from pipeline.simulate.scenarios import simulate
+from pipeline.types import Catheter, Frame, FrameTruth
+
+W, H = 80, 60
+CATHETER = Catheter(0.05, 0.001, 0.006, 0.003, 0.158, 3.8e-3, 1.15e-3, 5e-5)
+
+
+def _camera(name: str, z: float) -> Camera:
+    K = np.array([[100.0, 0, (W - 1) / 2], [0, 100.0, (H - 1) / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = z
+    return Camera(name, K, np.zeros(5), T, (W, H))
+
+
+@pytest.fixture()
+def rig() -> Rig:
+    return Rig({"top": _camera("top", 0.3), "side": _camera("side", 0.31)})
+
+
+def _frames(n=6, seed=0, side_dtype=np.uint16):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        truth = FrameTruth(
+            centerline_world=rng.normal(size=(7, 3)),
+            tip_world=rng.normal(size=3),
+            field_acting_world=rng.normal(size=3) * 0.01,
+            masks={c: rng.random((H, W)) > 0.7 for c in ("top", "side")},
+        )
+        side = rng.integers(0, np.iinfo(side_dtype).max, (H, W), dtype=side_dtype)
+        out.append(
+            Frame(
+                index=10 + 2 * i,
+                t_ns=1_000_000_000 + i * 100_000_000 + 7,
+                images={"top": rng.integers(0, 255, (H, W), dtype=np.uint8), "side": side},
+                field_world_T=rng.normal(size=3) * 0.02,
+                extra={"I_coil1_A": float(i) / 3, "F_x": math.nan if i == 2 else 1e-3 * i},
+                truth=truth,
+            )
+        )
+    return out
+
+
+def _write(path: Path, rig, frames, image_format: str) -> Path:
+    bg = {"top": np.full((H, W), 200, np.uint8)}
+    return write_recording(path, frames, rig=rig, catheter=CATHETER, frame_rate_hz=10.0,
+                           backgrounds=bg, image_format=image_format)  # fmt: skip
+
+
+def _assert_same_frame(a: Frame, b: Frame) -> None:
+    assert (a.index, a.t_ns, a.status) == (b.index, b.t_ns, b.status)
+    np.testing.assert_array_equal(a.field_world_T, b.field_world_T)
+    assert a.extra.keys() == b.extra.keys()
+    for k in a.extra:
+        assert a.extra[k] == b.extra[k] or (math.isnan(a.extra[k]) and math.isnan(b.extra[k]))
+    assert a.images.keys() == b.images.keys()
+    for cam in a.images:
+        assert a.images[cam].dtype == b.images[cam].dtype
+        np.testing.assert_array_equal(a.images[cam], b.images[cam])
+    assert (a.truth is None) == (b.truth is None)
+    if a.truth is not None:
+        np.testing.assert_array_equal(a.truth.centerline_world, b.truth.centerline_world)
+        np.testing.assert_array_equal(a.truth.tip_world, b.truth.tip_world)
+        np.testing.assert_array_equal(a.truth.field_acting_world, b.truth.field_acting_world)
+        assert a.truth.masks.keys() == b.truth.masks.keys()
+        for cam in a.truth.masks:
+            np.testing.assert_array_equal(a.truth.masks[cam], b.truth.masks[cam])
+
+
+def test_round_trip_equals_the_png_folder(tmp_path, rig):
+    frames = _frames()
+    png = open_recording(_write(tmp_path / "png", rig, frames, "png"))
+    fast_path = _write(tmp_path / "fast", rig, frames, "mcap")
+    fast = open_recording(fast_path)
+    assert fast.image_store is not None and not (fast_path / "images" / "000010_top.png").exists()
+    for src, a, b in zip(frames, png, fast, strict=True):
+        _assert_same_frame(a, b)
+        np.testing.assert_array_equal(b.images["side"], src.images["side"])  # 16-bit exact
+    np.testing.assert_array_equal(fast.t_ns, [f.t_ns for f in frames])
+    np.testing.assert_array_equal(fast.background("top"), png.background("top"))
+    # random access out of order, and a reader that travels to a worker process
+    for i in (4, 0, 5, 1):
+        _assert_same_frame(png.frame(i), fast.frame(i))
+    again = pickle.loads(pickle.dumps(fast))
+    _assert_same_frame(png.frame(3), again.frame(3))
+
+
+def test_bgr_images_and_the_official_decoder(tmp_path, rig):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "bgr"
+    with RecordingWriter(path, rig=rig, catheter=CATHETER, frame_rate_hz=5,
+                         image_format="mcap") as w:  # fmt: skip
+        imgs = [{c: rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for c in rig.names}
+                for _ in range(2)]  # fmt: skip
+        for k, im in enumerate(imgs):
+            w.add_frame(k, 1000 * (k + 1), [0.0, 0.01, 0.0], images=im)
+    rec = open_recording(path)
+    for k, fr in enumerate(rec):
+        for c in rig.names:
+            np.testing.assert_array_equal(fr.images[c], imgs[k][c])
+    # our RawImage parser against mcap-protobuf-support on every image message
+    mcap = path / "recording.mcap"
+    n = 0
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        raw = {(ch.topic, m.log_time): m.data for _s, ch, m in reader.iter_messages()}
+        summary = reader.get_summary()
+    for topic, t, msg in iter_decoded(mcap, ["/top/image", "/side/image"]):
+        ours = raw_image_array(raw[(topic, t)], topic)
+        ref = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)
+        assert msg.encoding == "bgr8" and ours.shape == (msg.height, msg.width, 3)
+        np.testing.assert_array_equal(ours.reshape(msg.height, -1), ref[:, : msg.width * 3])
+        n += 1
+    assert n == 4
+    # what Foxglove needs: a summary, the foxglove schema, calibrations and lz4 chunks
+    assert {s.name for s in summary.schemas.values()} >= {
+        "foxglove.RawImage",
+        "foxglove.CameraCalibration",
+        "foxglove.FrameTransforms",
+    }
+    assert {ci.compression for ci in summary.chunk_indexes} == {"lz4"}
+
+
+def test_writer_refuses_what_it_cannot_store(tmp_path, rig):
+    w = RecordingWriter(tmp_path / "r", rig=rig, catheter=CATHETER, frame_rate_hz=5,
+                        image_format="mcap")  # fmt: skip
+    try:
+        with pytest.raises(ValueError, match="uint8/uint16 grey or uint8 BGR"):
+            w.add_frame(0, 1, [0, 0, 0.01], images={c: np.zeros((H, W, 3), np.uint16) for c in rig.names})  # fmt: skip
+        with pytest.raises(ValueError, match=r"needs every camera's image.*\['side'\]"):
+            w.add_frame(1, 2, [0, 0, 0.01], images={"top": np.zeros((H, W), np.uint8)})
+        with pytest.raises(ValueError, match="give them to add_frame"):
+            w.image_path(0, "top")
+    finally:
+        w.abort()
+    with pytest.raises(ValueError, match="image_format must be one of"):
+        RecordingWriter(tmp_path / "x", rig=rig, catheter=CATHETER, frame_rate_hz=5,
+                        image_format="tiff")  # fmt: skip
+
+
+def _damaged_copy(path: Path, tmp_path: Path, name: str) -> Path:
+    out = tmp_path / name
+    shutil.copytree(path, out)
+    return out
+
+
+def test_truncated_store_reads_the_frames_before_the_cut(tmp_path, rig):
+    frames = _frames()
+    path = _write(tmp_path / "fast", rig, frames, "mcap")
+    store = McapImageStore(path / "recording.mcap")
+    # cut inside the chunk of frame 4's side image: frames 0-3 are whole
+    cut = next(c[0] for c in store._chunks if c[1] == frames[4].t_ns) + 40
+    cut_rec = _damaged_copy(path, tmp_path, "cut")
+    with open(cut_rec / "recording.mcap", "r+b") as f:
+        f.truncate(cut)
+    rec = open_recording(cut_rec, on_bad_frame="drop")
+    assert "no summary" in rec.image_store.damage
+    got = list(rec)
+    for a, b in zip(frames[:4], got[:4], strict=True):
+        assert b.status == "ok"
+        np.testing.assert_array_equal(b.images["top"], a.images["top"])
+        np.testing.assert_array_equal(b.images["side"], a.images["side"])
+    for b in got[4:]:
+        assert b.status == "dropped" and "no image at t_ns" in b.reason
+        assert "no summary" in b.reason
+    strict = open_recording(cut_rec)
+    with pytest.raises(ValueError, match=r"frame 20 camera '(top|side)': no image at t_ns"):
+        strict.frame(5)
+
+
+def test_corrupt_chunk_drops_only_its_frame(tmp_path, rig):
+    frames = _frames()
+    path = _write(tmp_path / "fast", rig, frames, "mcap")
+    store = McapImageStore(path / "recording.mcap")
+    top = next(cid for cid, topic in store.topics.items() if topic == "/top/image")
+    offset = next(c[0] for c in store._chunks if c[1] == frames[2].t_ns and top in c[3])
+    bad = _damaged_copy(path, tmp_path, "bad")
+    with open(bad / "recording.mcap", "r+b") as f:
+        f.seek(offset + 60 + 500)  # inside the chunk's compressed records
+        byte = f.read(1)
+        f.seek(-1, 1)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    rec = open_recording(bad, on_bad_frame="drop")
+    got = list(rec)
+    assert [g.status for g in got] == ["ok", "ok", "dropped", "ok", "ok", "ok"]
+    assert f"chunk at byte {offset}" in got[2].reason and "damaged" in got[2].reason
+    np.testing.assert_array_equal(got[3].images["side"], frames[3].images["side"])
+    with pytest.raises(ValueError, match="damaged"):
+        open_recording(bad).frame(2)
+
+
+def test_convert_keeps_every_truth_array_and_yaml_key(tmp_path, rig):
+    src = _write(tmp_path / "png", rig, _frames(), "png")
+    out = convert_recording(src, tmp_path / "fast")
+    a, b = open_recording(src), open_recording(out)
+    ta, tb = a.truth_arrays(), b.truth_arrays()
+    assert ta.keys() == tb.keys()
+    for k in ta:
+        np.testing.assert_array_equal(ta[k], tb[k])
+    keep = {k: v for k, v in a.meta.items() if k not in ("truth", "images_mcap")}
+    assert keep == {k: v for k, v in b.meta.items() if k not in ("truth", "images_mcap")}
+    assert (src / "frames.csv").read_bytes() == (out / "frames.csv").read_bytes()
+    for fa, fb in zip(a, b, strict=True):
+        _assert_same_frame(fa, fb)
+
+
+# --------------------------------------------------------------------- simulator and run
+CONFIG_TOML = """\
+[prbm]
+estimators = ["prbm_initial", "prbm_physics"]
+[logging]
+image_every = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sim")
+    kw = dict(frames=3, workers=1, progress=False)
+    png = simulate("constant-curvature", base / "png", image_format="png", **kw).path
+    fast = simulate("constant-curvature", base / "fast", image_format="mcap", **kw).path
+    return png, fast
+
+
+def test_simulator_writes_the_same_frames_in_the_fast_format(simulated):
+    png, fast = simulated
+    assert (fast / "recording.mcap").is_file() and not (fast / "truth" / "masks").exists()
+    a, b = open_recording(png), open_recording(fast)
+    assert len(a) == len(b) == 3
+    for fa, fb in zip(a, b, strict=True):
+        _assert_same_frame(fa, fb)
+    ta, tb = a.truth_arrays(), b.truth_arrays()
+    assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
+
+
+def test_run_gives_byte_identical_results(simulated, tmp_path):
+    png, fast = simulated
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(CONFIG_TOML)
+    for rec, out in ((png, tmp_path / "run_png"), (fast, tmp_path / "run_fast")):
+        res = CliRunner().invoke(app, ["run", str(rec), "--out", str(out), "-c", str(cfg), "-q"])
+        assert res.exit_code == 0, res.output
+    a = (tmp_path / "run_png" / "results.csv").read_bytes()
+    assert a == (tmp_path / "run_fast" / "results.csv").read_bytes()
+    assert a.count(b"\n") > 3
+
+
+def test_simulate_cli_refuses_an_unknown_format(tmp_path):
+    res = CliRunner().invoke(
+        app, ["simulate", "constant-curvature", "--out", str(tmp_path / "x"), "--format", "tiff"]
+    )
+    assert res.exit_code == 2 and "--format must be 'mcap' or 'png'" in res.output + res.stderr
+    assert not (tmp_path / "x").exists()
