@@ -166,3 +166,55 @@ def test_replay_at_a_fixed_rate_renumbers_and_stamps_host_time():
     assert frames[0].truth is None
     with pytest.raises(ValueError, match="speed"):
         ReplaySource(SAMPLE, speed=0)
+
+
+def test_aravis_camera_through_a_live_session_and_its_recording(fake_gige_camera, tmp_path):
+    """The fake camera through the whole session: pairing on the device clock, the chain (which
+    drops the ramp: it is no catheter against an empty background), the tip stream, and the
+    recording, read back as a recording with the camera's images bit for bit."""
+    from calibration import Camera, Rig
+    from pipeline.config import Config
+    from pipeline.live.session import RECORDING_NAME, LiveConfig, SessionSetup, run_session
+    from pipeline.recording import open_recording
+
+    big = Rig.load(ROOT / "calibration" / "rigs" / "bigmag_synthetic.yaml")
+    cams = {}
+    for name, c in big.cameras.items():
+        K = c.K.copy()
+        K[:2] /= 8
+        cams[name] = Camera(name, K, c.dist, c.T_cam_world, (256, 512))
+    sample = open_source("replay", SAMPLE).rec
+    setup = SessionSetup(
+        rig=Rig(cams), cameras=["top", "side"], catheter=sample.catheter,
+        T_world_base=sample.T_world_base,
+        backgrounds={c: np.zeros((512, 256), np.uint8) for c in ("top", "side")},
+        frame_rate_hz=20.0, name="fake-gige",
+    )  # fmt: skip
+    src = open_source(
+        "aravis",
+        {"top": f"{fake_gige_camera}@0,0,256,512", "side": f"{fake_gige_camera}@256,0,256,512"},
+        frame_rate_hz=20.0,
+    )
+    live = LiveConfig(
+        tip_endpoint="tcp://127.0.0.1:0", ws_port=None, pair_key="device", pair_tolerance_ms=0
+    )
+    timer = threading.Timer(30.0, lambda: pytest.fail("the session did not end in 30 s"))
+    timer.start()
+    try:
+        s = run_session(src, setup, Config(), live, tmp_path, max_frames=4, echo=lambda _m: None)
+    finally:
+        timer.cancel()
+        src.close()
+    assert s["pairs_processed"] == 4 and s["pairs_tracked"] == 0
+    # the session may stop between the two halves of the last buffer: one image unpaired
+    assert s["unpaired_total"] <= 1 and s["field"]["pairs_matched"] == 0
+    assert s["recorded"] >= 4 and s["record_dropped"] == 0
+    rec = open_recording(tmp_path / RECORDING_NAME)
+    y, x = np.mgrid[0:512, 0:512]
+    n = 0
+    for fr in rec:
+        full = np.hstack([fr.images["top"], fr.images["side"]])
+        np.testing.assert_array_equal(full, (x + y + int(full[0, 0])) % 255)
+        assert fr.field_world_T.tolist() == [0.0, 0.0, 0.0] and fr.extra["field_valid"] == 0.0
+        n += 1
+    assert n == s["recorded"]
