@@ -187,6 +187,9 @@ def plan_import(opts: ImportOptions) -> ImportPlan:
     video_times = [c for c in opts.times if c in opts.videos]
     if video_times:
         raise ValueError(f"--times {video_times[0]}=...: videos carry their own times")
+    for cam, bg in opts.backgrounds.items():
+        if not Path(bg).is_file():
+            raise FileNotFoundError(f"camera {cam!r}: background not found: {bg}")
     catheter, T, gravity = load_catheter(opts.catheter)
     unit = opts.image_time_unit or opts.time_unit
     # rig order, so that the recording lists cameras as the rig does; the first is the reference
@@ -311,6 +314,7 @@ def import_meta(plan: ImportPlan, max_unpaired: int = 1000) -> dict:
         "rig": str(Path(o.rig).resolve()),
         "catheter": str(Path(o.catheter).resolve()),
         "sources": {c: s.describe() for c, s in plan.cameras.items()},
+        "backgrounds": {c: str(Path(f).resolve()) for c, f in o.backgrounds.items()},
         "reference_camera": p.cameras[0],
         "frame_numbers": f"the index of the {p.cameras[0]!r} frame in its source (time order)",
         "time": "t_ns is the mean of the paired frames' times; dt_<camera>_s = camera - t",
@@ -376,6 +380,9 @@ def describe_plan(plan: ImportPlan, max_list: int = 20) -> str:
     spare = [c for c in plan.rig.names if c not in plan.cameras]
     if spare:
         lines.append(f"  rig cameras not imported: {', '.join(spare)}")
+    for cam in plan.cameras:
+        bg = plan.options.backgrounds.get(cam)
+        lines.append(f"  background {cam}: {bg if bg else 'none (the run learns one)'}")
     lines.append(
         f"paired: {len(p)} frames (tolerance ±{p.tolerance_ns / 1e9:.6g} s, reference camera "
         f"{p.cameras[0]!r}), {plan.frame_rate_hz:.4g} frames/s"
