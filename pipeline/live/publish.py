@@ -10,14 +10,16 @@ each frame is one two-part message ``[b"tip", JSON]``, the JSON an object (schem
 ``t_acquired_ns``     host clock (CLOCK_REALTIME, ns) when the pair's first image arrived
 ``t_published_ns``    host clock just before this message was sent (latency = difference)
 ``status``            ``"ok"`` (vision found the catheter) or ``"dropped"``
-``quality``           ``"ok"`` / ``"dropped"`` (a per-frame grade replaces it once the chain
-                      rates its frames)
+``quality``           the chain's grade of a tracked frame (``VisionOutput.quality``):
+                      ``"ok"``, ``"degraded"`` (usable, less certain) or ``"suspect"`` (failed
+                      a consistency check: do not act on it); ``"dropped"`` when not tracked
+``quality_reason``    why the grade is not ``"ok"`` ("" when ok)
 ``reason``            why the frame was dropped ("" when ok)
 ``tip_world_m``       [x, y, z] m, world frame (the chain's tip), or null
 ``direction_world``   unit [x, y, z] of the last link (the magnet's axis), or null
 ``theta_rad``         [[a, b], ...] joint angles, two per joint (PRBM convention), or null
 ``joints_world_m``    [[x, y, z], ...] m, base joint first, or null
-``tip_cov_m2``        3x3 tip covariance (m^2), null until the chain provides one
+``tip_cov_m2``        3x3 covariance of the tip (m^2, world), null where the chain has none
 ``field_world_T``     the field matched to the pair [Bx, By, Bz] T, or null (vision only)
 ``field_age_ns``      how old that field sample was at acquisition, or null
 ====================  =====================================================================
@@ -51,6 +53,7 @@ TIP_KEYS = (
     "t_published_ns",
     "status",
     "quality",
+    "quality_reason",
     "reason",
     "tip_world_m",
     "direction_world",
@@ -85,15 +88,16 @@ def tip_message(
         d = np.asarray(fit.directions_world[-1], dtype=np.float64)
         n = float(np.linalg.norm(d))
         direction = _list(d / n) if n > 0 else None
-    quality = getattr(out, "quality", None) or ("ok" if fit is not None else "dropped")
-    cov = tip_cov_m2 if tip_cov_m2 is not None else getattr(out, "tip_cov_m2", None)
+    quality = str(out.quality) if fit is not None else "dropped"
+    cov = tip_cov_m2 if tip_cov_m2 is not None else out.tip_cov_world_m2
     return {
         "schema": TIP_SCHEMA,
         "frame": int(frame),
         "t_acquired_ns": int(t_acquired_ns),
         "t_published_ns": None,
         "status": "ok" if fit is not None else "dropped",
-        "quality": str(quality),
+        "quality": quality,
+        "quality_reason": str(out.quality_reason) if fit is not None else "",
         "reason": str(out.reason),
         "tip_world_m": None if fit is None else _list(fit.tip_world),
         "direction_world": direction,

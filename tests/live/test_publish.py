@@ -22,11 +22,30 @@ def _dropped() -> VisionOutput:
 def test_a_dropped_frame_is_published_with_its_reason_and_nulls():
     m = tip_message(_dropped(), frame=3, t_acquired_ns=10, field_world_T=None, field_age_ns=None)
     assert tuple(m) == TIP_KEYS
-    assert m["status"] == "dropped" and m["quality"] == "dropped"
+    assert m["status"] == "dropped" and m["quality"] == "dropped" and m["quality_reason"] == ""
     assert m["reason"] == "frame 3: empty silhouette in 'top'"
     for k in ("tip_world_m", "direction_world", "theta_rad", "joints_world_m", "tip_cov_m2"):
         assert m[k] is None
     assert m["field_world_T"] is None and m["field_age_ns"] is None
+
+
+def test_a_tracked_frame_carries_the_chains_grade_and_covariance():
+    from dataclasses import replace
+
+    from pipeline.fitting import linkfit_from_joints
+
+    fit = linkfit_from_joints(np.array([[0.0, 0, 0], [0.02, 0, 0], [0.04, 0.003, 0]]))
+    cov = np.diag([1e-9, 4e-9, 9e-9])
+    out = replace(
+        _dropped(), status="ok", reason="", fit=fit, quality="degraded",
+        quality_reason="tip not refined", tip_cov_world_m2=cov,
+    )  # fmt: skip
+    m = tip_message(out, frame=3, t_acquired_ns=10, field_world_T=None, field_age_ns=None)
+    assert m["status"] == "ok" and m["quality"] == "degraded"
+    assert m["quality_reason"] == "tip not refined" and m["tip_cov_m2"] == cov.tolist()
+    assert m["tip_world_m"] == fit.tip_world.tolist()
+    d = fit.joints_world[-1] - fit.joints_world[-2]
+    assert np.allclose(m["direction_world"], d / np.linalg.norm(d), atol=1e-15)
 
 
 def test_publisher_sends_json_a_real_subscriber_decodes():

@@ -138,9 +138,15 @@ def test_replay_session_end_to_end_and_cathtrack_run_reproduces_it(tmp_path):
     assert sorted(processed + summary["dropped_behind_frames"]) == list(range(6))
     for m in msgs:
         assert tuple(m) == TIP_KEYS and m["schema"] == TIP_SCHEMA
-        assert m["status"] == "ok" and m["quality"] == "ok" and m["reason"] == ""
+        assert m["status"] == "ok" and m["reason"] == ""
+        # clean synthetic frames: the chain grades them ok
+        assert m["quality"] == "ok" and m["quality_reason"] == ""
         assert m["t_published_ns"] > m["t_acquired_ns"]
-        assert len(m["tip_world_m"]) == 3 and m["tip_cov_m2"] is None
+        assert len(m["tip_world_m"]) == 3
+        if m["tip_cov_m2"] is not None:  # where the chain gives one: symmetric, PSD, 3x3
+            cov = np.asarray(m["tip_cov_m2"])
+            assert cov.shape == (3, 3) and np.allclose(cov, cov.T)
+            assert np.all(np.linalg.eigvalsh(cov) >= -1e-18)
         assert np.linalg.norm(m["direction_world"]) == pytest.approx(1.0, abs=1e-12)
         assert np.asarray(m["theta_rad"]).shape[1] == 2
         assert len(m["joints_world_m"]) == len(m["theta_rad"]) + 1
