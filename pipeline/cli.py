@@ -883,8 +883,10 @@ def import_cmd(
         None, "--pair-tolerance", help="s between paired frames (default: half a frame period)"
     ),
     name: str | None = typer.Option(None, "--name", help="recording name (default: OUT's name)"),
-    image_format: str | None = typer.Option(
-        None, "--format", help="image storage of the recording: png or mcap (default: the writer's)"
+    image_format: str = typer.Option(
+        "mcap",
+        "--format",
+        help="images in one recording.mcap (raw, lz4: ~10x faster to read) or 'png' files",
     ),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="print what would be imported, write nothing"

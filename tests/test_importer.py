@@ -156,10 +156,13 @@ def test_h264_mp4_lossless_and_mjpg_avi_frame_by_frame(sample_frames, tmp_path):
         tmp_path / "field.csv",
         "--field-columns",
         "t,bx,by,bz",
+        "--format",
+        "png",
         "-q",
     )
     assert res.exit_code == 0, res.output
     assert "paired: 4 frames" in res.output
+    assert (out / "images" / "000003_side.png").is_file() and not (out / "recording.mcap").exists()
     rec, images = _imported(out)
     assert rec.cameras == ["top", "side"]
     assert rec.frame_numbers.tolist() == [0, 1, 2, 3]
@@ -294,16 +297,15 @@ def test_video_clocks_container_and_creation_time(small_rig, tmp_path):
         np.testing.assert_array_equal(images[k, "side"], frames[k])
 
 
-def test_format_option_reaches_the_writer(small_rig, tmp_path):
-    """--format mcap: the images go to the writer's MCAP store and read back unchanged."""
+def test_format_mcap_by_default(small_rig, tmp_path):
+    """The import writes the fast format by default (as the simulator does): the images go
+    to the writer's recording.mcap and read back unchanged."""
     top, side = _noise_images(3, 16), _noise_images(3, 17)
     _encode(tmp_path / "top.mkv", top, "ffv1", "gray")
     _encode(tmp_path / "side.mkv", side, "ffv1", "gray")
     videos = {c: str(tmp_path / f"{c}.mkv") for c in ("top", "side")}
     path, _ = run_import(
-        ImportOptions(
-            out=tmp_path / "rec", rig=small_rig, catheter=SAMPLE, videos=videos, image_format="mcap"
-        )
+        ImportOptions(out=tmp_path / "rec", rig=small_rig, catheter=SAMPLE, videos=videos)
     )
     assert (path / "recording.mcap").is_file() and not list((path / "images").glob("0*.png"))
     _, images = _imported(path)

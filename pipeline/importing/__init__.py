@@ -49,7 +49,7 @@ from pipeline.importing.sources import (
 )
 from pipeline.recording import RecordingWriter
 from pipeline.recording.catheter_yaml import catheter_from_dict
-from pipeline.recording.folder_layout import DEFAULT_T_WORLD_BASE, check_pose
+from pipeline.recording.folder_layout import DEFAULT_T_WORLD_BASE, IMAGE_FORMATS, check_pose
 from pipeline.types import Catheter
 
 __all__ = [
@@ -98,7 +98,9 @@ class ImportOptions:
     pair_tolerance_s: float | None = None  # default: half the shortest median frame period
     name: str | None = None
     overwrite: bool = False
-    image_format: str | None = None  # the writer's image storage (png, mcap); None: its default
+    # the writer's image storage: "mcap" (one recording.mcap, ~10x faster to read than PNG:
+    # what the simulator writes too) or "png" files
+    image_format: str = "mcap"
 
 
 @dataclass
@@ -155,6 +157,10 @@ def _s_to_ns(seconds: float, what: str) -> int:
 
 def plan_import(opts: ImportOptions) -> ImportPlan:
     """Read the rig, catheter, sources' times and the field log; pair and interpolate."""
+    if opts.image_format not in IMAGE_FORMATS:
+        raise ValueError(
+            f"--format must be one of {', '.join(IMAGE_FORMATS)}, got {opts.image_format!r}"
+        )
     both = set(opts.videos) & set(opts.images)
     if both:
         raise ValueError(f"camera {sorted(both)[0]!r} has both --video and --images")
@@ -324,7 +330,7 @@ def import_meta(plan: ImportPlan, max_unpaired: int = 1000) -> dict:
             "fps": o.fps,
             "name_pattern": o.name_pattern,
             "image_time_unit": o.image_time_unit or o.time_unit,
-            "image_format": o.image_format or "the writer's default",
+            "image_format": o.image_format,
         },
         "counts": {
             "frames_per_camera": {c: len(s) for c, s in plan.cameras.items()},
@@ -445,8 +451,7 @@ def run_import(opts: ImportOptions, *, progress: bool = False, plan: ImportPlan 
         extra_columns=extra,
         meta={"import": import_meta(plan)},
         overwrite=opts.overwrite,
-        # only when asked for: the writer's own default is the recording package's choice
-        **({} if opts.image_format is None else {"image_format": opts.image_format}),
+        image_format=opts.image_format,
     ) as writer:
         for cam, img in backgrounds.items():
             writer.write_background(cam, img)
