@@ -234,8 +234,8 @@ class Shadow:
     ``backdrop_behind_base_m`` behind the catheter's base (the gel phantom's floor for the top
     camera, its back wall for the side camera). The shadow is the exact central projection of
     the catheter's solid from each lamp point onto that plane, seen through the camera; in it
-    the backdrop's radiance drops by ``strength`` (the lamp's share of the light there; the
-    rest is ambient). With 20 mm at 300 mm and the backdrop 20 mm behind the base, the shadow
+    the backdrop's radiance drops by ``strength`` (the lamp's share of the light there, 20 % as
+    in issue 13; the rest is ambient). With 20 mm at 300 mm and the backdrop 20 mm behind the base, the shadow
     of the base lies ~1.3 mm (~19 px) off the body and that of a raised tip several mm: the
     issue's "offset ~20 px, 20 % darker, blurred". The shadow on the catheter itself is not
     modelled.
@@ -246,7 +246,7 @@ class Shadow:
     lamp_direction_deg: float = 90.0
     lamp_radius_m: float = 0.006
     backdrop_behind_base_m: float = 0.02
-    strength: float = 0.25
+    strength: float = 0.2
     samples: int = 7
 
     def lamp_points_world(self, camera: Camera) -> np.ndarray:

@@ -129,10 +129,21 @@ def _float(s: str) -> float:
 
 
 def read_vision_rows(results_csv: Path) -> list[dict]:
-    """The ``vision`` estimator's rows of a run's results.csv, in frame order."""
+    """The ``vision`` estimator's rows of a run's results.csv, one per frame in frame order.
+
+    A frame without one (a run in which vision never tracked has no ``vision`` column at
+    all) counts as dropped, with the reason its other rows give."""
     with open(results_csv, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("estimator") == "vision"]
-    return sorted(rows, key=lambda r: int(r["frame"]))
+        rows = list(csv.DictReader(f))
+    by_frame: dict[int, dict] = {}
+    for r in rows:
+        k = int(r["frame"])
+        if r.get("estimator") == "vision":
+            by_frame[k] = r
+        elif k not in by_frame or by_frame[k].get("estimator") != "vision":
+            by_frame.setdefault(k, {"frame": r["frame"], "estimator": "vision",
+                                    "status": "dropped", "reason": r.get("reason", "")})  # fmt: skip
+    return [by_frame[k] for k in sorted(by_frame)]
 
 
 def _covariance(row: dict) -> np.ndarray | None:
