@@ -14,7 +14,7 @@ stamped with its arrival time. A malformed message is counted (``bad``) and igno
 
 Matching (:meth:`FieldBuffer.match`): the latest sample at or before the pair's acquisition
 time, if it is at most ``max_age_ns`` old; otherwise no field (NaN: the frame is tracked by
-vision only, and the session records ``field_valid = 0``).
+vision only, and the session records NaN with ``field_valid = 0``).
 
 Endpoints: ``udp://HOST:PORT`` binds a UDP socket, ``zmq://HOST:PORT`` binds a SUB socket
 (senders connect a PUB to it), ``zmq+connect://HOST:PORT`` connects a SUB to a controller's

@@ -7,8 +7,8 @@ close, ``frames.csv``; per pair, at ``log_time`` = the pair's acquisition time (
 ``/<camera>/image`` as ``foxglove.RawImage`` (``mono8`` / ``mono16``, lossless: the images the
 chain saw, bit for bit) and ``/field`` (``B_x, B_y, B_z`` in T, ``field_valid`` 1/0,
 ``field_age_ns``, the gradient force ``F_x, F_y, F_z`` when the sample has one). A pair without
-a field sample is recorded with B = 0 and ``field_valid = 0`` (the chain does not use the
-field; a re-run's model-based estimators are meaningless on such frames). So
+a field sample is recorded with B = NaN and ``field_valid = 0`` (the chain tracks it all the
+same; a re-run skips only the model-based estimators there). So
 ``cathtrack run SESSION/session.mcap --out DIR`` re-runs the session's frames.
 
 Writing runs on its own thread behind a bounded queue (``max_queued`` pairs): a disk or a core

@@ -255,14 +255,14 @@ def run_session(
                 extra.update({"F_x": float(F[0]), "F_y": float(F[1]), "F_z": float(F[2])})
             if valid:
                 counts.field_matched += 1
-            # The chain refuses a non-finite field (vision.py _check_inputs) although vision
-            # does not use it: a pair without a field is tracked with B = 0 and recorded with
-            # field_valid = 0; the tip message says field null.
+            # A pair without a field is tracked all the same (vision does not use it) and
+            # recorded with NaN and field_valid = 0: a re-run skips only the model-based
+            # estimators there; the tip message says field null.
             fr = Frame(
                 index=n,
                 t_ns=int(t_ns),
                 images=images,
-                field_world_T=B if valid else np.zeros(3),
+                field_world_T=B if valid else nan_field(),
                 extra=extra,
             )
             made.append((fr, B if valid else None, age if valid else None, valid))

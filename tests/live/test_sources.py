@@ -215,6 +215,7 @@ def test_aravis_camera_through_a_live_session_and_its_recording(fake_gige_camera
     for fr in rec:
         full = np.hstack([fr.images["top"], fr.images["side"]])
         np.testing.assert_array_equal(full, (x + y + int(full[0, 0])) % 255)
-        assert fr.field_world_T.tolist() == [0.0, 0.0, 0.0] and fr.extra["field_valid"] == 0.0
+        # no field input: tracked by vision, recorded without a field
+        assert np.all(np.isnan(fr.field_world_T)) and fr.extra["field_valid"] == 0.0
         n += 1
     assert n == s["recorded"]
