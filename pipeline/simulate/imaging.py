@@ -14,7 +14,8 @@ formation, in this fixed order whatever the order of the list:
 3. sensor: photons to stored digital numbers (:class:`EmvaCamera`, EMVA 1288 model, mono or
    Bayer); without one the sensor is ideal (rounding to 8 bit, no noise);
 4. encoding: lossy compression (:class:`Jpeg`);
-5. recording: :class:`NoBackground` leaves out ``images/background_<cam>.png``.
+5. recording: :class:`NoBackground` leaves out ``images/background_<cam>.png``;
+   :class:`NoisyBackground` makes them a snapshot (or a few) rather than the noise-free mean.
 
 The renderer and the recording writer are in :mod:`pipeline.simulate.imaging_render`.
 """
@@ -476,6 +477,21 @@ class Jpeg:
 
 
 @dataclass(frozen=True)
+class NoisyBackground:
+    """Background images as a lab takes them: the mean of ``frames`` exposures of the empty
+    scene (one snapshot by default), so they carry the sensor's noise over sqrt(frames);
+    without this condition they are the noise-free mean of many exposures. Needs a sensor
+    (:class:`EmvaCamera`)."""
+
+    name: ClassVar[str] = "noisy-background"
+    frames: int = 1
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ValueError("NoisyBackground: frames must be >= 1")
+
+
+@dataclass(frozen=True)
 class NoBackground:
     """The recording holds no background images: the run must learn (or do without) them."""
 
@@ -627,7 +643,7 @@ class OtherRig:
 
 CONDITION_TYPES = (
     EmvaCamera, Shadow, Illumination, Flicker, LightMaterial, LowContrast, MotionBlur, Sheath,
-    Tool, CoilEdge, Jpeg, NoBackground, CalibrationError, OtherRig,
+    Tool, CoilEdge, Jpeg, NoisyBackground, NoBackground, CalibrationError, OtherRig,
 )  # fmt: skip
 
 

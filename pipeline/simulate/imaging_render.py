@@ -187,6 +187,9 @@ class ImagingRenderer:
         self.coil = im.first(c, im.CoilEdge)
         self.sheath = im.first(c, im.Sheath)
         self.material = im.first(c, im.LightMaterial)
+        self.noisy_background = im.first(c, im.NoisyBackground)
+        if self.noisy_background is not None and self.sensor is None:
+            raise ValueError("NoisyBackground: a noisy background needs an EmvaCamera condition")
         self.low_contrast = im.first(c, im.LowContrast)
         if self.low_contrast and self.low_contrast.noise_dn is None and self.sensor is None:
             raise ValueError(
@@ -425,7 +428,17 @@ class ImagingRenderer:
         r = self._coil_and_light(name, self._static(name, self._cam[name]["bg"].copy()), 1.0)
         if self.sensor is None:
             return im.ideal_capture(r)
-        return self.sensor.mean_image(r)
+        if self.noisy_background is None:
+            return self.sensor.mean_image(r)
+        n = self.noisy_background.frames
+        shots = [
+            self.sensor.capture(r, np.random.default_rng(_stable_seed("bg", self.seed, name, k)))
+            for k in range(n)
+        ]
+        if n == 1:
+            return shots[0]
+        mean = np.mean(np.stack(shots).astype(np.float64), axis=0)
+        return np.rint(mean).astype(shots[0].dtype)  # an average stored at the camera's depth
 
     def frame(self, i: int) -> tuple[dict, dict, dict]:
         """(images, truth masks, visible fractions) by camera for frame position ``i``."""

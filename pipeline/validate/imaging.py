@@ -50,6 +50,10 @@ CONDITIONS: dict[str, tuple[tuple, str]] = {
         (im.EmvaCamera(gain_db=36), im.Illumination()),
         "~9 DN, vignetting 30 % and a 30 % lamp gradient",
     ),
+    "noise-9dn-snapshot": (
+        (im.EmvaCamera(gain_db=36), im.Illumination(), im.NoisyBackground(1)),
+        "~9 DN, non-uniform light, and background images that are one noisy snapshot",
+    ),
     "12bit": ((im.EmvaCamera(gain_db=24, bits=12),), "24 dB, 12-bit stored as 16-bit"),
     "bayer": (
         (im.EmvaCamera(gain_db=12, bayer="RGGB"),),
@@ -85,7 +89,8 @@ CONDITIONS: dict[str, tuple[tuple, str]] = {
 # issue 13's targets: RMS <= 0.05 mm and max <= 0.25 mm under these conditions
 ACCURACY_TARGET = {
     "conditions": (
-        "clean", "noise-1dn", "noise-4dn", "noise-9dn", "noise-9dn-light", "12bit", "bayer",
+        "clean", "noise-1dn", "noise-4dn", "noise-9dn", "noise-9dn-light", "noise-9dn-snapshot",
+        "12bit", "bayer",
         "shadow", "jpeg80-flicker", "light-catheter", "low-contrast", "other-rig",
         "no-background",
     ),

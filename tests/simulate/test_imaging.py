@@ -117,6 +117,20 @@ def test_bayer_camera_noise_per_channel():
     assert out[8:-8, 8:-8, 1].mean() / 16 == pytest.approx(150 / 255 * 4095, rel=0.01)
 
 
+def test_noisy_background_is_a_mean_of_snapshots(seq):
+    """A background of n snapshots carries the sensor noise over sqrt(n)."""
+    sensor = im.EmvaCamera(gain_db=30)
+    mean = ImagingRenderer(seq, [sensor]).background("top").astype(float)
+    for n in (1, 4):
+        bg = ImagingRenderer(seq, [sensor, im.NoisyBackground(n)]).background("top")
+        d = (bg.astype(float) - mean)[200:-200, 300:-300]
+        level = float(mean[200:-200, 300:-300].mean())
+        expected = sensor.sigma_dn(level) ** 2 / n + (1 / 12 if n > 1 else 0.0)
+        assert d.var() == pytest.approx(expected, rel=0.1)
+    with pytest.raises(ValueError, match="EmvaCamera"):
+        ImagingRenderer(seq, [im.NoisyBackground()])
+
+
 def test_colour_radiance_needs_a_bayer_sensor():
     with pytest.raises(ValueError, match="Bayer"):
         im.EmvaCamera().capture(np.zeros((4, 4, 3)), np.random.default_rng(0))
