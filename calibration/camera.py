@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -24,6 +24,12 @@ class Camera:
     ``[k1, k2, p1, p2, k3]``, ``T_cam_world`` the 4x4 transform mapping world
     coordinates (m) to the camera frame (x right, y down, z forward), and
     ``image_size`` is ``(width, height)`` in px. Pixel centres sit at integer coordinates.
+
+    Calibration uncertainty (optional, 1-sigma; None: not known): ``sigma_f_px`` of the focal
+    lengths fx and fy, ``sigma_c_px`` of each principal-point coordinate, ``sigma_rot_rad`` of
+    each component of a small rotation of the camera frame (``R' = R(w) R``) and ``sigma_t_m``
+    of each component of its translation (camera frame). :mod:`pipeline.uncertainty`
+    propagates them into the refined tip's covariance.
     """
 
     name: str
@@ -33,6 +39,10 @@ class Camera:
     image_size: tuple[int, int]
     rms_px: float | None = None
     extra: dict = field(default_factory=dict, compare=False, repr=False)
+    sigma_f_px: float | None = None
+    sigma_c_px: float | None = None
+    sigma_rot_rad: float | None = None
+    sigma_t_m: float | None = None
 
     def __post_init__(self) -> None:
         K = _as_matrix(self.K, (3, 3), f"camera {self.name!r}: K")
@@ -65,6 +75,16 @@ class Camera:
             raise ValueError(
                 f"camera {self.name!r}: image_size must be positive, got {self.image_size}"
             )
+        for what in CALIBRATION_SIGMAS:
+            v = getattr(self, what)
+            if v is not None:
+                try:
+                    v = float(v)
+                except (TypeError, ValueError):
+                    raise ValueError(f"camera {self.name!r}: {what} must be a number") from None
+                if not (np.isfinite(v) and v >= 0):
+                    raise ValueError(f"camera {self.name!r}: {what} must be >= 0, got {v}")
+                object.__setattr__(self, what, v)
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "T_cam_world", T)
@@ -118,5 +138,14 @@ class Camera:
         uv[z <= 0] = np.nan
         return uv
 
+    @property
+    def has_calibration_sigma(self) -> bool:
+        """Whether the rig file gave any calibration uncertainty for this camera."""
+        return any(getattr(self, k) is not None for k in CALIBRATION_SIGMAS)
+
     def with_pose(self, T_cam_world: np.ndarray) -> Camera:
-        return Camera(self.name, self.K, self.dist, T_cam_world, self.image_size, self.rms_px)
+        return replace(self, T_cam_world=T_cam_world)
+
+
+# the optional calibration-uncertainty fields of Camera (rig file keys of the same names)
+CALIBRATION_SIGMAS = ("sigma_f_px", "sigma_c_px", "sigma_rot_rad", "sigma_t_m")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calibration.camera import Camera
+from calibration.camera import CALIBRATION_SIGMAS, Camera
 from pipeline.io import atomic_write_text
 
 RIG_FORMAT = "cathtrack-rig/1"
@@ -45,6 +45,7 @@ class Rig:
                     T_cam_world=c["T_cam_world"],
                     image_size=tuple(c["image_size"]),
                     rms_px=c.get("rms_px"),
+                    **{k: c[k] for k in CALIBRATION_SIGMAS if c.get(k) is not None},
                 )
             except KeyError as e:
                 raise ValueError(f"{source}: camera {name!r} lacks {e.args[0]!r}") from None
@@ -76,6 +77,10 @@ class Rig:
                 "T_cam_world": np.asarray(c.T_cam_world).tolist(),
                 "rms_px": None if c.rms_px is None else float(c.rms_px),
             }
+            # the calibration's 1-sigma uncertainties, only where known (older files lack them)
+            cams[name].update(
+                {k: float(getattr(c, k)) for k in CALIBRATION_SIGMAS if getattr(c, k) is not None}
+            )
         return {"format": RIG_FORMAT, "units": "m", "cameras": cams, "provenance": self.provenance}
 
     def dumps(self) -> str:

@@ -1,0 +1,179 @@
+"""Uncertainty of the silhouette refinements and how to check it (issue 13, item 5).
+
+* :func:`nees` and :func:`coverage`: the normalised estimation error squared
+  ``e^T C^-1 e`` of an error ``e`` (3,) against its covariance ``C`` (3, 3) and, over frames, the
+  share whose error lies in the ``probability`` ellipsoid (NEES <= chi2_3 quantile) with the mean
+  NEES (3 for an honest covariance). ``cathtrack validate imaging`` reports both per condition.
+* :func:`correlation_time`: residuals of neighbouring outline points are not independent (a
+  pixel's noise, or the staircase of a digitised edge, moves the edge over several crack points),
+  so ``n`` points carry the information of ``n / tau`` independent ones, with ``tau = 1 + 2
+  sum_k rho_k`` the integrated autocorrelation of the residuals along the outline (the variance
+  of a mean of correlated samples; the sum is truncated at the first lag whose correlation falls
+  below ``rho_min``, the "initial positive sequence").
+* :func:`local_scatter`: the outline's noise in this frame, as the residuals' scatter about their
+  own running mean along the outline (the smooth part is misfit, not noise).
+* :func:`calibration_covariance` and :func:`pixel_calibration_jacobian`: the rig file's
+  optional 1-sigma calibration uncertainties of a camera (``Camera.sigma_*``) as a covariance of
+  the ten parameters ``[dfx, dfy, dcx, dcy (px), w (3, rad), dt (3, m)]`` (camera frame:
+  ``X' = R(w) X + dt``) and the pixel's derivative with respect to them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from calibration import Camera
+
+CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
+
+
+def chi2_3_quantile(probability: float) -> float:
+    """The ``probability`` quantile of chi-square with 3 degrees of freedom."""
+    from scipy.stats import chi2
+
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {probability}")
+    return float(chi2.ppf(probability, 3))
+
+
+def nees(error: np.ndarray, cov: np.ndarray) -> float:
+    """``e^T C^-1 e`` of an error (3,) against its covariance (3, 3) (same units squared)."""
+    e = np.asarray(error, dtype=np.float64).reshape(3)
+    C = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(C))):
+        raise ValueError("nees: the error and the covariance must be finite")
+    try:
+        L = np.linalg.cholesky(0.5 * (C + C.T))
+    except np.linalg.LinAlgError:
+        raise ValueError("nees: the covariance is not positive definite") from None
+    z = np.linalg.solve(L, e)
+    return float(z @ z)
+
+
+def coverage(
+    errors: np.ndarray | Sequence[np.ndarray],
+    covs: np.ndarray | Sequence[np.ndarray],
+    probability: float = 0.95,
+) -> dict:
+    """Share of the errors (F, 3) inside their covariances' (F, 3, 3) ``probability``
+    ellipsoids, with the mean NEES. Frames whose error or covariance is missing (None or not
+    finite) are left out and counted in ``skipped``.
+
+    Returns ``{"coverage": float, "nees_mean": float, "nees_median": float, "n": int,
+    "skipped": int}`` (NaN figures when no frame has both)."""
+    if len(errors) != len(covs):
+        raise ValueError(f"coverage: {len(errors)} errors but {len(covs)} covariances")
+    q = CHI2_3_95 if probability == 0.95 else chi2_3_quantile(probability)
+    values, skipped = [], 0
+    for e, C in zip(errors, covs, strict=True):
+        if e is None or C is None:
+            skipped += 1
+            continue
+        e, C = np.asarray(e, np.float64), np.asarray(C, np.float64)
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(C))):
+            skipped += 1
+            continue
+        try:
+            values.append(nees(e, C))
+        except ValueError:
+            skipped += 1
+    if not values:
+        nan = float("nan")
+        return {"coverage": nan, "nees_mean": nan, "nees_median": nan, "n": 0, "skipped": skipped}
+    v = np.asarray(values)
+    return {
+        "coverage": float(np.mean(v <= q)),
+        "nees_mean": float(v.mean()),
+        "nees_median": float(np.median(v)),
+        "n": int(v.size),
+        "skipped": skipped,
+    }
+
+
+def correlation_time(residuals: np.ndarray, max_lag: int = 30, rho_min: float = 0.05) -> float:
+    """Integrated autocorrelation ``tau = 1 + 2 sum_k rho_k`` (>= 1) of residuals ordered along
+    the outline; the sum stops before the first lag whose correlation is below ``rho_min``."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    n = r.size
+    if n < 8:
+        return 1.0
+    r = r - r.mean()
+    var = float(r @ r) / n
+    if var <= 0:
+        return 1.0
+    tau = 1.0
+    for k in range(1, min(max_lag, n // 4) + 1):
+        rho = float(r[:-k] @ r[k:]) / (n * var)
+        if rho < rho_min:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def local_scatter(residuals: np.ndarray, window: int = 9) -> float:
+    """RMS (same unit) of residuals ordered along the outline about their running mean over
+    ``window`` samples, scaled by ``sqrt(w / (w - 1))`` so that white noise gives its std."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    n = r.size
+    if n < window + 2:
+        return float(np.sqrt(np.mean(r * r))) if n else float("nan")
+    c = np.concatenate([[0.0], np.cumsum(r)])
+    h = window // 2
+    lo = np.clip(np.arange(n) - h, 0, n)
+    hi = np.clip(np.arange(n) + h + 1, 0, n)
+    mean = (c[hi] - c[lo]) / (hi - lo)
+    return float(np.sqrt(np.mean((r - mean) ** 2) * window / (window - 1)))
+
+
+def calibration_covariance(camera: Camera) -> np.ndarray | None:
+    """The 10 x 10 covariance of ``[dfx, dfy, dcx, dcy, w, dt]`` from the camera's calibration
+    sigmas (diagonal; an unknown sigma counts as zero), or None if the rig gave none."""
+    if not camera.has_calibration_sigma:
+        return None
+
+    def s(v):
+        return 0.0 if v is None else float(v)
+
+    sig = np.array(
+        [s(camera.sigma_f_px)] * 2
+        + [s(camera.sigma_c_px)] * 2
+        + [s(camera.sigma_rot_rad)] * 3
+        + [s(camera.sigma_t_m)] * 3
+    )
+    return np.diag(sig * sig)
+
+
+def pixel_calibration_jacobian(camera: Camera, point_world: np.ndarray) -> np.ndarray:
+    """d pixel / d ``[dfx, dfy, dcx, dcy, w, dt]`` (2, 10) at a world point (3,), with the
+    perturbation ``X_cam' = R(w) X_cam + dt`` (small w: ``X_cam + w x X_cam``), distortion
+    neglected in the derivative (it changes it by the distortion's few per cent)."""
+    X = camera.to_camera(np.asarray(point_world, np.float64).reshape(1, 3))[0]
+    x, y, z = X
+    if not z > 0:
+        raise ValueError(f"camera {camera.name!r}: the point is behind the camera")
+    fx, fy = camera.K[0, 0], camera.K[1, 1]
+    G = np.zeros((2, 10))
+    G[0, 0] = x / z  # u = fx x / z + cx
+    G[1, 1] = y / z
+    G[0, 2] = G[1, 3] = 1.0
+    # d pixel / d X_cam
+    P = np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]])
+    # d (w x X) / d w = -[X]x
+    Xx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    G[:, 4:7] = P @ (-Xx)
+    G[:, 7:10] = P
+    return G
+
+
+__all__ = [
+    "CHI2_3_95",
+    "calibration_covariance",
+    "chi2_3_quantile",
+    "correlation_time",
+    "coverage",
+    "local_scatter",
+    "nees",
+    "pixel_calibration_jacobian",
+]

@@ -1,0 +1,133 @@
+"""pipeline/uncertainty.py against Monte-Carlo references and closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from calibration import Camera
+from pipeline.uncertainty import (
+    CHI2_3_95,
+    calibration_covariance,
+    correlation_time,
+    coverage,
+    local_scatter,
+    nees,
+    pixel_calibration_jacobian,
+)
+
+
+def _random_cov(rng) -> np.ndarray:
+    A = rng.normal(size=(3, 3)) * np.array([1e-5, 3e-5, 2e-6])
+    return A @ A.T + 1e-13 * np.eye(3)
+
+
+def test_chi2_constant():
+    assert CHI2_3_95 == pytest.approx(chi2.ppf(0.95, 3), rel=1e-12)
+
+
+def test_coverage_of_errors_drawn_from_their_covariance():
+    """Errors drawn from the very Gaussian each frame claims: 95 % inside, mean NEES 3, within
+    the sampling error (binomial sd of 4000 frames: 0.34 %; NEES sd sqrt(6 / 4000) = 0.039)."""
+    rng = np.random.default_rng(1)
+    covs = [_random_cov(rng) for _ in range(4000)]
+    errs = [rng.multivariate_normal(np.zeros(3), C) for C in covs]
+    res = coverage(errs, covs)
+    assert res["n"] == 4000 and res["skipped"] == 0
+    assert abs(res["coverage"] - 0.95) < 4 * np.sqrt(0.95 * 0.05 / 4000)
+    assert abs(res["nees_mean"] - 3.0) < 4 * np.sqrt(6.0 / 4000)
+    assert res["nees_median"] == pytest.approx(chi2.ppf(0.5, 3), abs=0.12)
+    # a covariance half the true one (std / sqrt 2): NEES doubles, coverage drops to
+    # P(chi2_3 <= 7.81 / 2) = 72 %
+    half = coverage(errs, [0.5 * C for C in covs])
+    assert half["nees_mean"] == pytest.approx(6.0, abs=8 * np.sqrt(24.0 / 4000))
+    assert abs(half["coverage"] - chi2.cdf(CHI2_3_95 / 2, 3)) < 4 * np.sqrt(0.25 / 4000)
+    # another probability
+    p90 = coverage(errs, covs, probability=0.9)
+    assert abs(p90["coverage"] - 0.9) < 4 * np.sqrt(0.09 / 4000)
+
+
+def test_nees_closed_form_and_bad_input():
+    C = np.diag([1e-10, 4e-10, 9e-10])
+    assert nees(np.array([1e-5, 2e-5, 3e-5]), C) == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="positive definite"):
+        nees(np.ones(3), -np.eye(3))
+    with pytest.raises(ValueError, match="finite"):
+        nees(np.array([np.nan, 0, 0]), np.eye(3))
+    res = coverage([np.zeros(3), None, np.ones(3)], [np.eye(3), np.eye(3), None])
+    assert res["n"] == 1 and res["skipped"] == 2
+    with pytest.raises(ValueError, match="2 errors but 1"):
+        coverage([np.zeros(3)] * 2, [np.eye(3)])
+
+
+def test_correlation_time_of_a_moving_average():
+    """White noise averaged over m samples: rho_k = (m - k) / m, so tau = m (the variance of a
+    long mean is m times the white estimate); white noise: tau = 1."""
+    rng = np.random.default_rng(2)
+    w = rng.normal(size=200_000)
+    assert correlation_time(w) == pytest.approx(1.0, abs=0.03)
+    m = 5
+    ma = np.convolve(w, np.ones(m) / m, mode="valid")
+    # truncated where rho < 0.05: exact for m = 5 (rho_4 = 0.2, rho_5 = 0)
+    assert correlation_time(ma) == pytest.approx(m, rel=0.03)
+    # the variance of block means of 500 samples matches tau var / 500
+    blocks = ma[: len(ma) // 500 * 500].reshape(-1, 500).mean(axis=1)
+    assert blocks.var() == pytest.approx(correlation_time(ma) * ma.var() / 500, rel=0.15)
+
+
+def test_local_scatter_ignores_a_smooth_misfit():
+    rng = np.random.default_rng(3)
+    n = 4000
+    noise = 0.3 * rng.normal(size=n)
+    smooth = 2.0 * np.sin(np.linspace(0, 6 * np.pi, n))
+    assert local_scatter(noise) == pytest.approx(0.3, rel=0.05)
+    assert local_scatter(noise + smooth) == pytest.approx(0.3, rel=0.05)
+
+
+def _camera(**sigmas) -> Camera:
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.02, 0.3]
+    K = [[4000.0, 0, 640], [0, 4010.0, 512], [0, 0, 1]]
+    return Camera("c", K, np.zeros(5), T, (1280, 1024), **sigmas)
+
+
+def test_pixel_calibration_jacobian_matches_finite_differences():
+    from pipeline.simulate.imaging import CalibrationError
+
+    cam = _camera()
+    X = np.array([0.004, 0.003, 0.01])
+    G = pixel_calibration_jacobian(cam, X)
+    uv0 = cam.project(X[None])[0]
+    for k in range(10):
+        p = np.zeros(10)
+        h = [1e-3, 1e-3, 1e-3, 1e-3, 1e-7, 1e-7, 1e-7, 1e-8, 1e-8, 1e-8][k]
+        p[k] = h
+        if k < 2:  # the simulator's focal parameter is relative: df = f * p
+            p[k] = h / cam.K[k, k]
+        du = (CalibrationError.perturb_camera(cam, p).project(X[None])[0] - uv0) / h
+        np.testing.assert_allclose(G[:, k], du, rtol=1e-4, atol=1e-6)
+
+
+def test_calibration_covariance_from_the_rig_fields():
+    assert calibration_covariance(_camera()) is None
+    C = calibration_covariance(_camera(sigma_f_px=4.0, sigma_c_px=0.5, sigma_t_m=5e-5))
+    np.testing.assert_allclose(
+        np.diag(C), [16.0, 16.0, 0.25, 0.25, 0.0, 0.0, 0.0, 2.5e-9, 2.5e-9, 2.5e-9]
+    )
+    with pytest.raises(ValueError, match="sigma_c_px must be >= 0"):
+        _camera(sigma_c_px=-1.0)
+
+
+def test_rig_file_round_trips_the_calibration_sigmas(tmp_path):
+    from calibration import Rig
+
+    rig = Rig({"c": _camera(sigma_f_px=4.0, sigma_rot_rad=3e-4)})
+    rig.save(tmp_path / "rig.yaml")
+    text = (tmp_path / "rig.yaml").read_text()
+    assert "sigma_f_px" in text and "sigma_c_px" not in text
+    back = Rig.load(tmp_path / "rig.yaml").cameras["c"]
+    assert back.sigma_f_px == 4.0 and back.sigma_rot_rad == 3e-4 and back.sigma_c_px is None
+    # a rig file without them (all older ones) loads as before
+    plain = Rig({"c": _camera()})
+    assert "sigma" not in plain.dumps()
