@@ -109,7 +109,12 @@ def test_replay_session_end_to_end_and_cathtrack_run_reproduces_it(tmp_path):
         assert ready.wait(5)
         time.sleep(0.3)  # the SUB's connection is up before the first tip goes out
 
-    live = LiveConfig(tip_endpoint="tcp://127.0.0.1:0", ws_port=0, queue_size=2)
+    # the sender runs in this process and shares the GIL with the chain, which can starve it
+    # for tens of ms on a loaded machine: a generous age keeps this test about the path (the
+    # age rule itself is tested in test_field_input.py)
+    live = LiveConfig(
+        tip_endpoint="tcp://127.0.0.1:0", ws_port=0, queue_size=2, field_max_age_ms=500.0
+    )
     try:
         summary = run_session(
             src, setup, Config(), live, tmp_path / "s", field_input=field_in,
@@ -151,7 +156,7 @@ def test_replay_session_end_to_end_and_cathtrack_run_reproduces_it(tmp_path):
         assert np.asarray(m["theta_rad"]).shape[1] == 2
         assert len(m["joints_world_m"]) == len(m["theta_rad"]) + 1
         assert m["joints_world_m"][-1] == m["tip_world_m"]
-        assert m["field_world_T"] == B_SENT and 0 <= m["field_age_ns"] <= 50e6
+        assert m["field_world_T"] == B_SENT and 0 <= m["field_age_ns"] <= 500e6
     lat = sorted((m["t_published_ns"] - m["t_acquired_ns"]) / 1e6 for m in msgs)
     assert summary["latency_ms"]["max"] == pytest.approx(lat[-1])
     # the session recording re-runs: same vision tips, bit for bit, for every processed frame
