@@ -52,9 +52,55 @@ def _allows_none(annotation) -> bool:
 class SegmentationConfig(_Section):
     """Silhouettes from background difference (pipeline/segmentation.py)."""
 
-    threshold: float = Field(25.0, description="grey-level difference that counts as catheter")
-    threshold_mode: Literal["fixed", "otsu"] = Field(
-        "fixed", description="otsu: Otsu on the difference image, never below `threshold`"
+    threshold: float = Field(
+        25.0, description="grey-level difference that counts as catheter (threshold_mode fixed)"
+    )
+    threshold_mode: Literal["noise", "fixed", "otsu"] = Field(
+        "noise",
+        description="noise: hysteresis at k_strong / k_weak times each image's measured noise; "
+        "fixed: `threshold`; otsu: Otsu on the difference image, never below `threshold`",
+    )
+    k_strong: float = Field(
+        5.0, gt=0, description="seed threshold, in units of the measured noise (block means)"
+    )
+    k_weak: float = Field(
+        2.5, gt=0, description="growth threshold (hysteresis), in units of the measured noise"
+    )
+    min_strong_dn: float = Field(
+        5.0, ge=0, description="the seed threshold is never below this (DN; noise-free images)"
+    )
+    min_weak_dn: float = Field(
+        2.5, ge=0, description="the growth threshold is never below this (DN)"
+    )
+    coarse_factor: int = Field(
+        4, ge=1, description="detection on f x f block means (noise f times lower), then full "
+        "resolution in the box found"
+    )
+    stats_band_step: int = Field(
+        8, ge=1, description="gain, offset and noise from every this-many-th row of blocks"
+    )
+    fit_gain_offset: bool = Field(
+        True, description="fit image = a background + b per frame (flicker, auto-exposure)"
+    )
+    max_gain_change: float = Field(
+        1.5, gt=1, description="a fitted gain beyond [1/x, x] is not applied (another scene)"
+    )
+    max_offset_dn: float = Field(
+        40.0, ge=0, description="a fitted offset beyond this (DN) is not applied"
+    )
+    edge_snr: float = Field(
+        10.0, gt=0, description="smooth the difference until contrast / noise reaches this"
+    )
+    max_edge_sigma_px: float = Field(
+        4.0, ge=0, description="the most smoothing (Gaussian sigma, px) of the difference"
+    )
+    shadow_radius_tubes: float = Field(
+        1.2, ge=0, description="with a tube prior, the edge is at half the contrast within "
+        "this many tube widths (a shadow beside the body falls below it)"
+    )
+    min_contrast_of_main: float = Field(
+        0.5, ge=0, le=1, description="keep another component only if its mean contrast is at "
+        "least this share of the body's (a detached shadow is fainter)"
     )
     blur_px: int = Field(
         0, ge=0, description="Gaussian blur kernel (odd px, 0 = off) before the threshold"
@@ -78,14 +124,27 @@ class SegmentationConfig(_Section):
         3000, ge=0, description="fill holes up to this area (specular highlights)"
     )
     roi_margin_px: int = Field(
-        8, ge=0, description="morphology runs only in the foreground box plus this margin"
+        8, ge=0, description="full resolution runs only in the foreground box plus this margin"
     )
     fallback: Literal["error", "otsu_dark", "otsu_bright"] = Field(
         "error",
         description="no background for a camera: raise, or Otsu on the image (dark/bright catheter)",
     )
     background_frames: int = Field(
-        15, ge=1, description="frames for a learnt (per-pixel median) background"
+        15, ge=1, description="frames for a learnt background (median, repaired, tested)"
+    )
+    max_static_fraction: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="a learnt background is refused if the catheter did not move over more "
+        "than this share of its length (inpainted from the backdrop around it)",
+    )
+    max_noise_dn: float = Field(
+        20.0,
+        gt=0,
+        description="the measured noise is capped here (DN): a frame unlike its background "
+        "over half of it is not noise",
     )
     max_foreground_fraction: float = Field(
         0.2,
@@ -303,6 +362,39 @@ class FittingConfig(_Section):
     moving_average_mode: Literal["causal", "centred"] = "causal"
 
 
+class QualityConfig(_Section):
+    """Consistency checks of every tracked frame (pipeline/quality.py, issue 13): a frame that
+    fails one is ``suspect`` (the observers reject it); one whose refinement was refused is
+    ``degraded`` (its noise inflated)."""
+
+    length_tol: float = Field(
+        0.05, gt=0, description="fitted length off the catheter's by more than this fraction"
+    )
+    base_tol_m: float = Field(
+        0.001, gt=0, description="fitted base farther than this from the known base pose"
+    )
+    min_on_mask: float = Field(
+        0.9,
+        ge=0,
+        le=1,
+        description="least fraction of the re-projected centreline on each camera's mask",
+    )
+    max_unexplained: float = Field(
+        0.15,
+        ge=0,
+        le=1,
+        description="largest fraction of a mask farther than the tube (+ margin) from the shape",
+    )
+    margin_px: float = Field(
+        3.0,
+        ge=0,
+        description="slack around the re-projected tube before a mask pixel is unexplained",
+    )
+    degraded_inflation: float = Field(
+        3.0, ge=1, description="a degraded frame's vision noise is inflated by this factor"
+    )
+
+
 class PrbmConfig(_Section):
     """Pseudo-rigid-body model (pipeline/prbm.py, thesis §2.8)."""
 
@@ -359,6 +451,7 @@ class Config(_Section):
     filtering: FilteringConfig = FilteringConfig()
     ultrasound: UltrasoundConfig = UltrasoundConfig()
     fitting: FittingConfig = FittingConfig()
+    quality: QualityConfig = QualityConfig()
     prbm: PrbmConfig = PrbmConfig()
     observers: ObserverConfig = ObserverConfig()
     logging: LoggingConfig = LoggingConfig()

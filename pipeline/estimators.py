@@ -102,10 +102,19 @@ class ObserverEstimator:
     fit's centreline by :func:`vision_chain_angles`), the measurement the observers expect.
     """
 
-    def __init__(self, name: str, observer, catheter, T_world_base, delay_s: float = 0.0):
+    def __init__(
+        self,
+        name: str,
+        observer,
+        catheter,
+        T_world_base,
+        delay_s: float = 0.0,
+        degraded_inflation: float = 1.0,
+    ):
         self.name, self.observer = name, observer
         self.catheter, self.T = catheter, T_world_base
         self.field = _Delayed(delay_s)
+        self.degraded_inflation = float(degraded_inflation)
         self.last = None
 
     def step(self, v, fit):
@@ -117,10 +126,12 @@ class ObserverEstimator:
             n = self.observer.n_vision
             theta = vision_chain_angles([fit], self.catheter, n, self.T)[0]
         if isinstance(self.observer, ExtendedKalmanFilter):
-            # The EKF also fuses the silhouettes' refined tip (None when refused).
+            # The EKF also fuses the silhouettes' refined tip (None when refused); a degraded
+            # frame's measurement counts for less (issue 13: the observers use the quality).
             tip = getattr(v, "tip_refined_world", None)
+            scale = self.degraded_inflation if v.quality == "degraded" else 1.0
             self.last = self.observer.step(
-                B, theta, v.gradient_force_world_N, tip_measured_world=tip
+                B, theta, v.gradient_force_world_N, tip_measured_world=tip, noise_scale=scale
             )
         else:
             self.last = self.observer.step(B, theta, v.gradient_force_world_N)
@@ -276,8 +287,17 @@ def _against_model(rec, vision, fits, model: Prbm, delay: int):
     delayed fields: what the data-driven noises compare."""
     theta = vision_chain_angles(fits, rec.catheter, model.n_links, rec.T_world_base)
     B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
-    Bd = np.concatenate([np.repeat(B[:1], delay, axis=0), B[: len(B) - delay]]) if delay else B
-    pred_theta, pred_tip, _ = model.solve_sequence(Bd, gravity_of(rec), rec.T_world_base)
+    F = len(B)
+    # the field acting `delay` frames later (the first frames take the first field); a delay
+    # longer than the recording leaves only those
+    Bd = np.concatenate([np.repeat(B[:1], min(delay, F), axis=0), B[: max(F - delay, 0)]])
+    # frames without a field (NaN) have no prediction: they drop out of the noise estimates
+    pred_theta = np.full((F, model.n_links, 2), np.nan)
+    pred_tip = np.full((F, 3), np.nan)
+    known = np.all(np.isfinite(Bd), axis=1)
+    if known.any():
+        th, tip, _ = model.solve_sequence(Bd[known], gravity_of(rec), rec.T_world_base)
+        pred_theta[known], pred_tip[known] = th, tip
     return theta, pred_theta, pred_tip
 
 
@@ -423,5 +443,14 @@ def build_estimators(
             estimate_compliance=o.ekf_estimate_compliance,
             tip_std_m=tip_std,
         )
-        out.append(ObserverEstimator("ekf", ekf, cat, T, delay_s=d_s))
+        out.append(
+            ObserverEstimator(
+                "ekf",
+                ekf,
+                cat,
+                T,
+                delay_s=d_s,
+                degraded_inflation=config.quality.degraded_inflation,
+            )
+        )
     return out

@@ -347,6 +347,7 @@ class ExtendedKalmanFilter:
         gradient_force_world_N=None,
         tip_measured_world=None,
         tip_std_m: float | None = None,
+        noise_scale: float = 1.0,
     ) -> ObserverEstimate:
         """One frame: predict with the PRBM, update with the vision angles and tip if any.
 
@@ -354,7 +355,11 @@ class ExtendedKalmanFilter:
         angles: ``y = [theta; tip]``, ``h(q) = [h_theta(q); tip_world(q)]``, ``R`` block
         diagonal with ``tip_std_m`` (default: the constructor's) per axis; the chi-square gate
         is over the stacked innovation. Either part may be missing (None / NaN).
+        ``noise_scale`` multiplies the measurement's standard deviations (a degraded frame).
+        The estimate carries the tip's covariance ``J P J^T`` (J the tip's Jacobian).
         """
+        if not noise_scale >= 1.0:
+            raise ValueError(f"noise_scale must be at least 1, got {noise_scale}")
         B = np.asarray(field_world_T, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(B)):
             raise ValueError(f"field_world_T is not finite: {B}")
@@ -408,7 +413,8 @@ class ExtendedKalmanFilter:
                 Hs.append(self.tip_jacobian(q))
                 nus.append(tip_y - self._tip(q))
                 Rs.append(np.full(3, sigma_tip**2))
-            Hq, nu, R = np.vstack(Hs), np.concatenate(nus), np.diag(np.concatenate(Rs))
+            Hq, nu = np.vstack(Hs), np.concatenate(nus)
+            R = np.diag(np.concatenate(Rs)) * noise_scale**2
             H = np.hstack([Hq, np.zeros((Hq.shape[0], m))]) if self.estimate_compliance else Hq
             S = H @ self.P @ H.T + R
             S = 0.5 * (S + S.T)
@@ -424,10 +430,12 @@ class ExtendedKalmanFilter:
         self._B_prev, self._grad_prev, self._q_eq_prev = B, gradient_force_world_N, q_eq
         q = self.x[:m].reshape(-1, 2)
         joints = self.model.joints(q, self.T)
+        J = self.tip_jacobian(self.x[:m])
         return ObserverEstimate(
             theta=q.copy(),
             joints_world=joints,
             tip_world=joints[-1].copy(),
             covariance=self.P.copy(),
             nis=nis,
+            tip_covariance_m2=J @ self.P[:m, :m] @ J.T,
         )

@@ -94,7 +94,12 @@ def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
     force = None
     if all(k in fr.extra for k in ("F_x", "F_y", "F_z")):
         force = np.array([fr.extra[k] for k in ("F_x", "F_y", "F_z")], dtype=np.float64)
+    logged = fr.logged_result or {}  # the frame's quality: judged on the images, logged
+    cov = logged.get("tips_cov_world_m2", {}).get("vision")
     return VisionOutput(
+        quality=logged.get("quality", "ok"),
+        quality_reason=logged.get("quality_reason", ""),
+        tip_cov_world_m2=None if cov is None else np.asarray(cov, dtype=np.float64).reshape(3, 3),
         status="ok",
         reason="",
         gradient_force_world_N=force,

@@ -633,6 +633,43 @@ pre{background:#f6f6f6;padding:.8em;overflow:auto}
 """
 
 
+def _quality_html(s: dict) -> str:
+    """Tracked frames by quality (ok / degraded / suspect), the vision error per quality where
+    truth exists, and the first flagged frames with their reasons."""
+    q = s.get("quality")
+    if not q:
+        return "<p>No quality recorded (a run of an older cathtrack).</p>"
+    err = q.get("vision_tip_error", {})
+    rows = "".join(
+        f"<tr><td class='name'>{k}</td><td>{q.get(k, 0)}</td>"
+        + (
+            f"<td>{err[k]['rms_mm']:.3f}</td><td>{err[k]['max_mm']:.3f}</td>"
+            if k in err
+            else "<td>–</td><td>–</td>"
+        )
+        + "</tr>"
+        for k in ("ok", "degraded", "suspect")
+    )
+    flagged = q.get("flagged", [])
+    lines = "".join(
+        f"<tr><td>{_e(f['frame'])}</td><td class='name'>{_e(f['quality'])}</td>"
+        f"<td class='name'>{_e(f['reason'])}</td></tr>"
+        for f in flagged[:50]
+    )
+    more = f"<p>… and {len(flagged) - 50} more (summary.json).</p>" if len(flagged) > 50 else ""
+    table = (
+        "<table id='quality'><thead><tr><th>quality</th><th>frames</th>"
+        "<th>vision RMS mm</th><th>vision max mm</th></tr></thead>" + rows + "</table>"
+    )
+    if not flagged:
+        return table + "<p>Every tracked frame passed the consistency checks.</p>"
+    return (
+        table
+        + "<table id='flagged'><thead><tr><th>frame</th><th>quality</th><th>reason</th></tr>"
+        + f"</thead>{lines}</table>{more}"
+    )
+
+
 def _html(run: RunData, plots: list[str]) -> str:
     s = run.summary
     n_drop = len(s["dropped"])
@@ -676,6 +713,8 @@ def _html(run: RunData, plots: list[str]) -> str:
 <h2>Time per stage</h2>
 {_timings_html(s)}
 {figs.get("timings", "")}
+<h2>Frame quality</h2>
+{_quality_html(s)}
 <h2>Dropped frames ({n_drop} of {_e(s["frames"])})</h2>
 {_dropped_html(run)}
 <h2>Configuration</h2>

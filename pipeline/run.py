@@ -127,11 +127,17 @@ def _model_input(v: VisionOutput) -> VisionOutput:
 def _estimate_frame(
     v: VisionOutput, model_in: VisionOutput, fit: LinkFit | None, estimators, note
 ) -> FrameResult:
-    """Every estimator's tip for one frame; one estimator failing does not stop the run."""
+    """Every estimator's tip for one frame; one estimator failing does not stop the run. A
+    suspect frame's vision is withheld from the estimators (the observers reject it)."""
     tips: dict[str, np.ndarray] = {}
     joints: dict[str, np.ndarray] = {}
+    covs: dict[str, np.ndarray] = {}
     if fit is not None:
         tips["vision"] = fit.tip_world
+        if v.tip_cov_world_m2 is not None:
+            covs["vision"] = v.tip_cov_world_m2
+    if v.quality == "suspect":
+        fit, model_in = None, replace(model_in, tip_refined_world=None)
     for est in estimators:
         try:
             tip = est.step(model_in, fit)
@@ -141,6 +147,9 @@ def _estimate_frame(
         if tip is not None:
             tips[est.name] = tip
             joints[est.name] = est.last.joints_world
+            cov = getattr(est.last, "tip_covariance_m2", None)
+            if cov is not None:
+                covs[est.name] = cov
     if "bigmag_tracker" in v.references:
         tips["bigmag_tracker"] = np.asarray(v.references["bigmag_tracker"])[-1]
     return FrameResult(
@@ -153,6 +162,9 @@ def _estimate_frame(
         timings_s=v.timings_s,
         metrics=v.metrics,
         joints_world=joints,
+        quality=v.quality,
+        quality_reason=v.quality_reason,
+        tips_cov_world_m2=covs,
     )
 
 

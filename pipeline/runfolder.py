@@ -70,11 +70,18 @@ def run_is_complete(out_dir, recording_path, config: Config) -> bool:
 RESULT_COLUMNS = [
     "frame", "t_ns", "estimator", "status", "reason",
     "tip_x_m", "tip_y_m", "tip_z_m", "err_x_mm", "err_y_mm", "err_z_mm", "err_mm",
+    "quality", "tip_std_x_m", "tip_std_y_m", "tip_std_z_m",
 ]  # fmt: skip
 
 
 def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> str:
-    """One row per frame and estimator; errors where truth exists (mm)."""
+    """One row per frame and estimator; errors where truth exists (mm).
+
+    ``quality`` is the frame's vision quality on the ``vision`` row (ok, degraded, suspect;
+    ``reason`` says why it is not ok) and ``ok`` on the others (the observers reject suspect
+    vision); ``tip_std_*_m`` the tip's standard deviation per world axis where the estimator
+    gives a covariance (the vision tip's refinement, the EKF).
+    """
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(RESULT_COLUMNS)
@@ -85,16 +92,21 @@ def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> st
             if tip is None:
                 status = "dropped"
                 reason = r.reason or f"{name}: no estimate"
-                w.writerow([r.index, r.t_ns, name, status, reason] + [""] * 7)
+                w.writerow([r.index, r.t_ns, name, status, reason] + [""] * 11)
                 continue
             tip = np.asarray(tip, dtype=np.float64)
-            row = [r.index, r.t_ns, name, "ok", ""] + [repr(float(x)) for x in tip]
+            vision = name == "vision"
+            reason = r.quality_reason if vision else ""
+            row = [r.index, r.t_ns, name, "ok", reason] + [repr(float(x)) for x in tip]
             if truth is not None:
                 d = (tip - np.asarray(truth)) * 1e3
                 row += [repr(float(x)) for x in d] + [repr(float(np.linalg.norm(d)))]
             else:
                 row += [""] * 4
-            w.writerow(row)
+            row.append(r.quality if vision else "ok")
+            cov = r.tips_cov_world_m2.get(name)
+            std = [""] * 3 if cov is None else [repr(float(x)) for x in np.sqrt(np.diag(cov))]
+            w.writerow(row + std)
     return buf.getvalue()
 
 
@@ -138,11 +150,37 @@ def summarize(recording_name: str, results: Sequence[FrameResult], fp: str) -> d
         "frames": len(results),
         "processed": len(ok),
         "dropped": [{"frame": r.index, "reason": r.reason} for r in results if r.status != "ok"],
+        "quality": quality_summary(ok),
         "estimators": names,
         "tip_error": errors,
         "timings": timings,
         "versions": versions(),
     }
+
+
+QUALITIES = ("ok", "degraded", "suspect")
+
+
+def quality_summary(tracked: Sequence[FrameResult]) -> dict:
+    """How many tracked frames are ok, degraded and suspect; the frames that are not ok with
+    their reasons; the vision tip error per quality where truth exists (mm)."""
+    out: dict = {q: sum(r.quality == q for r in tracked) for q in QUALITIES}
+    out["flagged"] = [
+        {"frame": r.index, "quality": r.quality, "reason": r.quality_reason}
+        for r in tracked
+        if r.quality != "ok"
+    ]
+    by_quality = {}
+    for q in QUALITIES:
+        e = [
+            np.linalg.norm(np.asarray(r.tips_world["vision"]) - np.asarray(r.truth_tip_world))
+            for r in tracked
+            if r.quality == q and "vision" in r.tips_world and r.truth_tip_world is not None
+        ]
+        if e:
+            by_quality[q] = error_stats_mm(np.asarray(e))
+    out["vision_tip_error"] = by_quality
+    return out
 
 
 def _refinement_summary(vision: Sequence[VisionOutput]) -> dict:

@@ -160,6 +160,7 @@ class ObserverEstimate:
     tip_world: np.ndarray
     covariance: np.ndarray | None = None
     nis: float = float("nan")  # normalised innovation squared of this frame's update
+    tip_covariance_m2: np.ndarray | None = None  # (3, 3) of tip_world, where known (EKF)
 
 
 @dataclass(frozen=True)
@@ -204,3 +205,7 @@ class FrameResult:
     timings_s: Mapping[str, float] = field(default_factory=dict)
     metrics: Mapping[str, float] = field(default_factory=dict)
     joints_world: Mapping[str, np.ndarray] = field(default_factory=dict)  # per estimator (n+1, 3)
+    quality: Quality = "ok"  # the frame's vision quality (VisionOutput.quality)
+    quality_reason: str = ""
+    # per estimator, the tip's covariance (3, 3) m^2 where the estimator gives one
+    tips_cov_world_m2: Mapping[str, np.ndarray] = field(default_factory=dict)

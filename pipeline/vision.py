@@ -27,6 +27,7 @@ from pipeline.filtering import filter_cloud
 from pipeline.fitting import fit_links, linkfit_from_centreline, linkfit_from_joints, with_tip
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
+from pipeline.quality import Assessment, assess
 from pipeline.segmentation import BackgroundModel, segment
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
@@ -152,6 +153,21 @@ class VisionChain:
             centreline_world, fitting or self.config.fitting, self.T_world_base
         )
 
+    def assess(
+        self, fit: LinkFit, sil: Silhouettes | None, refinement_reasons: Sequence[str] = ()
+    ) -> Assessment:
+        """The frame's quality: its final fit checked against the catheter's length, the known
+        base and, with silhouettes, every camera's mask (pipeline/quality.py)."""
+        return assess(
+            fit,
+            self.catheter,
+            self.T_world_base,
+            self.config.quality,
+            masks=None if sil is None else sil.masks,
+            cameras=None if self.rig is None else self.rig.cameras,
+            refinement_reasons=refinement_reasons,
+        )
+
     def with_tip(self, fit: LinkFit, tip_world: np.ndarray) -> LinkFit:
         """The fit with its tip replaced by a refined one (3,) m (the silhouettes' magnet)."""
         return with_tip(fit, tip_world, self.T_world_base)
@@ -239,7 +255,10 @@ class VisionChain:
             return dropped_output(frame, reason, timer.s), None
         for why in () if ref is None else ref.reasons:
             log.log(frame.t_ns, "warning", f"frame {frame.index}: {why}")
-        out = _output(frame, sil, carved, filtered, fit if ref is None else ref.fit, ref, timer)
+        final = fit if ref is None else ref.fit
+        with timer("quality"):
+            judged = self.assess(final, sil, () if ref is None else ref.reasons)
+        out = _output(frame, sil, carved, filtered, final, ref, timer, judged)
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
@@ -307,12 +326,13 @@ def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> 
     )
 
 
-def _output(frame, sil, carved, filtered, fit, ref, timer) -> VisionOutput:
+def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -> VisionOutput:
     metrics = {
         "n_carved": float(len(carved)),
         "n_filtered": float(len(filtered)),
         "fit_residual_rms_m": fit.residual_rms_m,
     }
+    metrics.update({f"check_{k}": float(v) for k, v in judged.metrics.items()})
     if sil is not None:
         metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
     tip = None if ref is None else ref.tip
@@ -339,7 +359,19 @@ def _output(frame, sil, carved, filtered, fit, ref, timer) -> VisionOutput:
         references=dict(frame.references),
         timings_s=dict(timer.s),
         metrics=metrics,
+        quality=judged.quality,
+        quality_reason=judged.reason,
+        tip_cov_world_m2=_tip_cov(tip, fit),
     )
+
+
+def _tip_cov(tip: TipRefinement | None, fit: LinkFit) -> np.ndarray | None:
+    """The vision tip's covariance (3, 3) m^2: the silhouette refinement's, when the final
+    tip is the refined one and the refinement gives one (pipeline/tip.py); else None."""
+    cov = None if tip is None else getattr(tip, "cov_world_m2", None)
+    if cov is None or not np.allclose(fit.tip_world, tip.tip_world, rtol=0, atol=1e-9):
+        return None
+    return np.asarray(cov, dtype=np.float64)
 
 
 def _tip_off_the_body(masks, cameras, cat, cl: CentrelineRefinement) -> TipRefinement:

@@ -277,3 +277,37 @@ def test_ekf_gates_out_a_tip_outlier_over_the_stacked_innovation():
     ests = [ekf.step(B, vision[f], tip_measured_world=tip_meas[f]) for f, B in enumerate(fields)]
     assert ekf.rejected == 1 and ests[60].nis > ekf._gate(2 * N + 3)
     assert 1e3 * np.linalg.norm(ests[60].tip_world - tips[60]) < 0.5
+
+
+def test_ekf_noise_scale_is_the_measurement_std_scaled():
+    """A degraded frame's inflated noise: noise_scale k on std sigma updates exactly as std
+    k * sigma does."""
+    _model, fields, theta, tips = _truth(40)
+    model = Prbm.from_catheter(_catheter(), N, "start", compliance=TRUE_K)
+    rng = np.random.default_rng(2)
+    vision = theta + 0.01 * rng.standard_normal(theta.shape)
+    a = ExtendedKalmanFilter(model, G, T_WB, measurement_std_rad=0.01, tip_std_m=1e-4)
+    b = ExtendedKalmanFilter(model, G, T_WB, measurement_std_rad=0.03, tip_std_m=3e-4)
+    for f, B in enumerate(fields):
+        ea = a.step(B, vision[f], tip_measured_world=tips[f], noise_scale=3.0)
+        eb = b.step(B, vision[f], tip_measured_world=tips[f])
+        np.testing.assert_allclose(ea.theta, eb.theta, rtol=0, atol=1e-10)  # rounding, 40 frames
+        # the same update; the two solves round differently (~1e-8 relative)
+        np.testing.assert_allclose(ea.covariance, eb.covariance, rtol=1e-6, atol=1e-20)
+    with pytest.raises(ValueError, match="noise_scale"):
+        a.step(fields[0], vision[0], noise_scale=0.5)
+
+
+def test_ekf_tip_covariance_matches_sampling_the_state():
+    """The tip's covariance J P J^T against Monte Carlo: tips of states drawn from N(x, P)."""
+    _model, fields, theta, _tips = _truth(30)
+    model = Prbm.from_catheter(_catheter(), N, "start", compliance=TRUE_K)
+    ekf = ExtendedKalmanFilter(model, G, T_WB, measurement_std_rad=0.01)
+    for f, B in enumerate(fields):
+        est = ekf.step(B, theta[f] if f % 3 == 0 else None)
+    rng = np.random.default_rng(4)
+    q = rng.multivariate_normal(ekf.x, est.covariance, size=4000)
+    tips = np.array([model.joints(qi.reshape(-1, 2), T_WB)[-1] for qi in q])
+    mc = np.cov(tips.T)
+    # the linearisation holds at this spread (sub-mm): within the sampling error of 4000 draws
+    np.testing.assert_allclose(est.tip_covariance_m2, mc, rtol=0.1, atol=0.05 * np.abs(mc).max())

@@ -342,6 +342,9 @@ class McapLogger:
             "truth_tip_world": {"type": ["array", "null"]},
             "timings_s": {"type": "object"},
             "metrics": {"type": "object"},
+            "quality": {"type": "string"},
+            "quality_reason": {"type": "string"},
+            "tips_cov_world_m2": {"type": "object"},
         }
 
         def make():
@@ -712,6 +715,15 @@ class McapLogger:
             else [float(x) for x in np.asarray(result.truth_tip_world).reshape(3)],
             "timings_s": {k: float(v) for k, v in result.timings_s.items()},
             "metrics": {k: _finite_or_none(v) for k, v in result.metrics.items()},
+            # the frame's quality and the tips' covariances (3x3 m^2, row-major): the vision
+            # tip's is an image-stage output that replay reads back
+            "quality": str(getattr(result, "quality", "ok")),
+            "quality_reason": str(getattr(result, "quality_reason", "")),
+            "tips_cov_world_m2": {
+                k: [float(x) for x in np.asarray(c).reshape(9)]
+                for k, c in getattr(result, "tips_cov_world_m2", {}).items()
+                if np.all(np.isfinite(c))
+            },
         }
         # json.dumps writes NaN for a non-finite tip, which is not JSON: tips stay finite or absent.
         for k, v in msg["tips_world"].items():

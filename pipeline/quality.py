@@ -1,0 +1,148 @@
+"""Is this frame's shape consistent with what we know? (issue 13: no wrong frame is ``ok``)
+
+A tracker that closes a control loop must never hand out a confidently wrong tip. Every
+tracked frame is checked against what is known independently of the fit:
+
+* the fitted length against the catheter's length (a fragmentary silhouette fits a stub);
+* the fitted base against the known base pose (the inserter does not move in a frame);
+* the 3-D shape re-projected into every camera against that camera's mask: the shape must lie
+  on the mask (``on_mask``), and the mask must be explained by the shape's tube
+  (``unexplained``: mask pixels farther than the tube's image radius plus a margin);
+* what the refinements from the silhouettes said: a refused refinement, or views that do not
+  agree, leave a less certain frame.
+
+A failed check makes the frame ``suspect`` (observers reject it, a controller must not act on
+it); a refused refinement makes it ``degraded`` (usable, with inflated noise). The checks cost
+well under a millisecond: the centreline is projected at ~0.25 mm steps and the tube is drawn
+only in the masks' bounding boxes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pipeline.config import QualityConfig
+from pipeline.types import Catheter, LinkFit
+
+_STEP_M = 2.5e-4  # centreline samples for the re-projection, about 3.5 px at BigMag's scale
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """A frame's quality, why, and the figures it was judged on."""
+
+    quality: str  # "ok" | "degraded" | "suspect"
+    reasons: tuple[str, ...] = ()
+    metrics: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def reason(self) -> str:
+        return "; ".join(self.reasons)
+
+
+def assess(
+    fit: LinkFit,
+    catheter: Catheter,
+    T_world_base: np.ndarray,
+    config: QualityConfig,
+    *,
+    masks: Mapping[str, np.ndarray] | None = None,
+    cameras: Mapping | None = None,
+    refinement_reasons: Sequence[str] = (),
+) -> Assessment:
+    """The quality of one frame's final fit (see the module docstring).
+
+    ``masks`` and ``cameras`` (by camera name) enable the re-projection checks; without them
+    (recordings that deliver clouds) only the length and the base are checked.
+    """
+    suspect: list[str] = []
+    metrics: dict[str, float] = {}
+    C = _centreline(fit)
+    length = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+    metrics["length_err_mm"] = (length - catheter.length_m) * 1e3
+    if abs(length - catheter.length_m) > config.length_tol * catheter.length_m:
+        suspect.append(
+            f"fitted length {length * 1e3:.1f} mm, the catheter is {catheter.length_m * 1e3:.1f} mm"
+        )
+    base_off = float(np.linalg.norm(C[0] - np.asarray(T_world_base)[:3, 3]))
+    metrics["base_err_mm"] = base_off * 1e3
+    if base_off > config.base_tol_m:
+        suspect.append(f"fitted base {base_off * 1e3:.2f} mm from the known base")
+    if masks and cameras:
+        for name, mask in masks.items():
+            on, unexplained = reprojection(C, catheter, cameras[name], mask, config.margin_px)
+            metrics[f"{name}_on_mask"] = on
+            metrics[f"{name}_unexplained"] = unexplained
+            if on < config.min_on_mask:
+                suspect.append(f"{name}: {100 * (1 - on):.0f} % of the shape off the mask")
+            if unexplained > config.max_unexplained:
+                suspect.append(f"{name}: {100 * unexplained:.0f} % of the mask unexplained")
+    if suspect:
+        return Assessment("suspect", tuple(suspect) + tuple(refinement_reasons), metrics)
+    if refinement_reasons:
+        return Assessment("degraded", tuple(refinement_reasons), metrics)
+    return Assessment("ok", (), metrics)
+
+
+def reprojection(
+    centreline_world: np.ndarray,
+    catheter: Catheter,
+    camera,
+    mask: np.ndarray,
+    margin_px: float,
+) -> tuple[float, float]:
+    """(fraction of the centreline's samples that project onto the mask, fraction of the
+    mask's pixels farther than the tube's image radius + ``margin_px`` from the projected
+    centreline). A sample outside the image counts as off the mask."""
+    C = _resample(np.asarray(centreline_world, dtype=np.float64), _STEP_M)
+    uv = camera.project(C)
+    h, w = mask.shape
+    ok = np.all(np.isfinite(uv), axis=1)
+    iu = np.full(len(uv), -1, np.int64)
+    iv = np.full(len(uv), -1, np.int64)
+    iu[ok] = np.rint(uv[ok, 0]).astype(np.int64)
+    iv[ok] = np.rint(uv[ok, 1]).astype(np.int64)
+    inside = ok & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    on = np.zeros(len(uv), bool)
+    on[inside] = mask[iv[inside], iu[inside]]
+    # the tube's widest image radius (the magnet's, at the nearest sample)
+    z = camera.to_camera(C)[:, 2]
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    radius_m = max(catheter.body_radius_m, catheter.magnet_radius_m)
+    r_px = float(f * radius_m / max(float(np.min(z[z > 0])), 1e-9)) if np.any(z > 0) else 0.0
+    # the mask's bounding box (OpenCV scans the 8-bit view without a copy)
+    bx, by, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
+    if bw == 0 or bh == 0:
+        return float(on.mean()) if on.size else 0.0, 1.0
+    x0, x1, y0, y1 = bx, bx + bw, by, by + bh
+    tube = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    pts = uv[ok] - np.array([x0, y0])
+    if len(pts) >= 2:
+        thickness = max(1, int(np.ceil(2.0 * (r_px + margin_px))))
+        # 4 fractional bits: the polyline is drawn at 1/16 px
+        cv2.polylines(
+            tube, [np.rint(pts * 16).astype(np.int32)], False, 1, thickness, cv2.LINE_8, shift=4
+        )
+    crop = mask[y0:y1, x0:x1]
+    unexplained = float(np.count_nonzero(crop & (tube == 0)) / max(np.count_nonzero(crop), 1))
+    return float(on.mean()), unexplained
+
+
+def _centreline(fit: LinkFit) -> np.ndarray:
+    C = fit.centerline_world
+    return np.asarray(fit.joints_world if C is None else C, dtype=np.float64)
+
+
+def _resample(C: np.ndarray, step_m: float) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    if s[-1] <= 0:
+        return C[:1]
+    t = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / step_m)) + 1))
+    return np.stack([np.interp(t, s, C[:, k]) for k in range(3)], axis=1)
+
+
+__all__ = ["Assessment", "assess", "reprojection"]

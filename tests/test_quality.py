@@ -1,0 +1,102 @@
+"""The per-frame consistency checks (pipeline/quality.py) on the sample's exact silhouettes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import QualityConfig
+from pipeline.fitting import linkfit_from_centreline
+from pipeline.quality import assess, reprojection
+from pipeline.recording import open_recording
+
+SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rec = open_recording(SAMPLE)
+    fr = rec.frame(5)
+    assert fr.truth is not None and fr.truth.masks
+    masks = {c: np.asarray(m, bool) for c, m in fr.truth.masks.items()}
+    return rec, fr.truth.centerline_world, masks
+
+
+def _fit(rec, C):
+    return linkfit_from_centreline(np.asarray(C, float), None, rec.T_world_base)
+
+
+def _judge(rec, C, masks, reasons=()):
+    return assess(
+        _fit(rec, C),
+        rec.catheter,
+        rec.T_world_base,
+        QualityConfig(),
+        masks=masks,
+        cameras=rec.rig.cameras,
+        refinement_reasons=reasons,
+    )
+
+
+def test_the_true_shape_on_its_exact_masks_is_ok(scene):
+    rec, C, masks = scene
+    a = _judge(rec, C, masks)
+    assert a.quality == "ok" and a.reason == ""
+    for cam in masks:
+        assert a.metrics[f"{cam}_on_mask"] > 0.99
+        assert a.metrics[f"{cam}_unexplained"] < 0.01
+    assert abs(a.metrics["length_err_mm"]) < 0.2 and a.metrics["base_err_mm"] < 0.05
+
+
+def test_a_stub_fitted_to_part_of_the_catheter_is_suspect(scene):
+    """Issue 13's low-contrast failure: a ~10 mm stub at the base, every frame 'ok'."""
+    rec, C, masks = scene
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    a = _judge(rec, C[s <= 0.010], masks)
+    assert a.quality == "suspect"
+    assert "fitted length" in a.reason and "unexplained" in a.reason
+
+
+def test_a_shape_beside_the_catheter_is_suspect(scene):
+    rec, C, masks = scene
+    a = _judge(rec, np.asarray(C) + [0.0, 0.0, 0.003], masks)  # 3 mm up: off both masks
+    assert a.quality == "suspect"
+    assert "from the known base" in a.reason and "off the mask" in a.reason
+
+
+def test_a_mask_with_more_than_the_catheter_is_suspect(scene):
+    """A shadow or a second object segmented with the catheter: the shape does not explain it."""
+    rec, C, masks = scene
+    cam = next(iter(masks))
+    m = masks[cam].copy()
+    ys, xs = np.nonzero(m)
+    dy = int(0.4 * (ys.max() - ys.min())) + 40
+    m[np.clip(ys + dy, 0, m.shape[0] - 1), xs] = True  # a copy of the silhouette, shifted
+    a = _judge(rec, C, {**masks, cam: m})
+    assert a.quality == "suspect" and f"{cam}:" in a.reason and "unexplained" in a.reason
+
+
+def test_a_refused_refinement_degrades_an_otherwise_consistent_frame(scene):
+    rec, C, masks = scene
+    a = _judge(rec, C, masks, reasons=("tip not refined: misfit 0.9 px",))
+    assert a.quality == "degraded" and a.reason == "tip not refined: misfit 0.9 px"
+
+
+def test_clouds_without_masks_check_length_and_base_only(scene):
+    rec, C, _ = scene
+    a = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig())
+    assert a.quality == "ok" and not any("on_mask" in k for k in a.metrics)
+    short = replace(rec.catheter, length_m=rec.catheter.length_m * 1.2)
+    assert assess(_fit(rec, C), short, rec.T_world_base, QualityConfig()).quality == "suspect"
+
+
+def test_reprojection_of_a_shape_outside_the_image_is_off_the_mask(scene):
+    rec, C, masks = scene
+    cam = next(iter(masks))
+    on, _ = reprojection(
+        np.asarray(C) + [1.0, 0, 0], rec.catheter, rec.rig.cameras[cam], masks[cam], 3.0
+    )
+    assert on == 0.0
