@@ -1121,11 +1121,15 @@ def validate_imaging_cmd(
                 f"--conditions: unknown {', '.join(unknown)}; known: {', '.join(CONDITIONS)}"
             )
     n = frames if frames is not None else (6 if quick else 40)
-    validate_imaging(
+    doc = validate_imaging(
         out, frames=n, conditions=names, seed=seed, config=Config.load(config),
         progress=not quiet,
     )  # fmt: skip
     typer.echo(f"wrote {out / 'report.md'} and {out / 'results.json'}")
+    crashed = [k for k, r in doc["conditions"].items() if "crashed" in r]
+    if crashed:
+        typer.echo(f"crashed under: {', '.join(crashed)}", err=True)
+        raise typer.Exit(1)  # ran, but the chain raised under some conditions
 
 
 def main() -> None:  # pragma: no cover

@@ -396,7 +396,17 @@ def validate_imaging(
     results: dict = {}
     console = _console(progress)
     for name in names:
-        res = run_condition(out, name, sequence, seed, cfg)
+        try:
+            res = run_condition(out, name, sequence, seed, cfg)
+        except Exception as e:  # a crash under one condition is its result; the rest still run
+            results[name] = {
+                "crashed": f"{type(e).__name__}: {e}".strip(),
+                "description": CONDITIONS[name][1],
+                "conditions": im.describe(CONDITIONS[name][0]),
+            }
+            if console is not None:
+                console.print(f"{name}: [bold red]crashed[/]: {results[name]['crashed']}")
+            continue
         res["targets_met"] = targets_met(name, res)
         results[name] = res
         if console is not None:
@@ -460,6 +470,8 @@ COLUMNS = (
 
 
 def _row(name: str, r: dict) -> list[str]:
+    if "crashed" in r:
+        return [name] + ["-"] * (len(COLUMNS) - 2) + [f"crashed: {r['crashed'][:80]}"]
     met = r.get("targets_met", {})
     missed = [k for k, v in met.items() if not v]
     return [
@@ -492,7 +504,7 @@ def rich_table(doc: dict):
 
 def report_markdown(doc: dict) -> str:
     conds = doc["conditions"]
-    flags = {r["flags"] for r in conds.values()}
+    flags = {r["flags"] for r in conds.values() if "flags" in r}
     lines = [
         "# Vision under realistic imaging (issue 13)",
         "",
@@ -511,6 +523,9 @@ def report_markdown(doc: dict) -> str:
     for name, r in conds.items():
         lines.append("| " + " | ".join(_row(name, r)) + " |")
     bounds = {n: r["calibration_bound"] for n, r in conds.items() if "calibration_bound" in r}
+    crashed = [n for n, r in conds.items() if "crashed" in r]
+    if crashed:
+        lines += ["", f"**Crashed** (the run raised; see Conditions): {', '.join(crashed)}."]
     if bounds:
         lines += [
             "",
@@ -549,6 +564,8 @@ def report_markdown(doc: dict) -> str:
             for c in r["conditions"]
         )
         lines.append(f"- **{name}**: {r['description']}. {params or 'no condition'}.")
-        if r.get("dropped_reasons"):
+        if "crashed" in r:
+            lines.append(f"  - crashed: {r['crashed']}")
+        elif r.get("dropped_reasons"):
             lines.append(f"  - first dropped: {r['dropped_reasons'][0]}")
     return "\n".join(lines) + "\n"

@@ -31,6 +31,7 @@ def test_every_condition_runs(protocol):
     assert list(doc["conditions"]) == list(vi.CONDITIONS)
     report = (out / "report.md").read_text()
     for name, r in doc["conditions"].items():
+        assert "crashed" not in r, (name, r.get("crashed"))
         assert r["frames"] == FRAMES, name
         assert (out / "runs" / name / "results.csv").is_file()
         assert f"| {name} |" in report
