@@ -276,6 +276,37 @@ def identify_cmd(
     typer.echo(f"wrote {out}")
 
 
+# --- MCAP files that other tools wrote, for run, batch and serve (pipeline/recording/mcap_input.py)
+_IMAGE_TOPIC_OPT = typer.Option(
+    [], "--image-topic", help="CAM=TOPIC for an MCAP another tool wrote (repeat per camera)"
+)
+_FIELD_TOPIC_OPT = typer.Option(
+    None, "--field-topic", help="the field topic of such an MCAP (none: vision only)"
+)
+_RIG_OPT = typer.Option(None, "--rig", help="rig YAML for such an MCAP")
+_CATHETER_OPT = typer.Option(
+    None, "--catheter", help="catheter YAML or recording.yaml for such an MCAP"
+)
+
+
+def _recording_source(path: Path, image_topic: list[str], field_topic, rig, catheter):
+    """``path``, or ``path`` with the reader options of an MCAP another tool wrote (the one
+    helper of run, batch and serve). Example: ``--image-topic top=/cam0/image --image-topic
+    side=/cam1/image --field-topic /coils/field --rig rig.yaml --catheter catheter.yaml``."""
+    from pipeline.recording import RecordingSource
+
+    if not (image_topic or field_topic or rig or catheter):
+        return path
+    if not image_topic:
+        raise ValueError("--field-topic, --rig and --catheter need --image-topic CAM=TOPIC")
+    options = {"image_topics": _cam_map(image_topic, "--image-topic"), "field_topic": field_topic}
+    if rig is not None:
+        options["rig"] = str(rig)
+    if catheter is not None:
+        options["catheter"] = str(catheter)
+    return RecordingSource(path, options)
+
+
 @app.command("run")
 def run_cmd(
     recording: Path = typer.Argument(..., help="recording folder (or any registered format)"),
@@ -285,6 +316,10 @@ def run_cmd(
     ),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="do not write run.mcap"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+    image_topic: list[str] = _IMAGE_TOPIC_OPT,
+    field_topic: str | None = _FIELD_TOPIC_OPT,
+    rig: Path | None = _RIG_OPT,
+    catheter: Path | None = _CATHETER_OPT,
 ) -> None:
     """Track shape and tip in every frame of a recording; write the run folder.
 
@@ -292,6 +327,10 @@ def run_cmd(
     results.csv (one row per frame and estimator), summary.json and config.toml.
 
     Example: cathtrack run recordings/sample --out runs/sample
+
+    An MCAP another tool wrote: cathtrack run lab.mcap --out runs/lab --image-topic
+    top=/cam0/image --image-topic side=/cam1/image --field-topic /coils/field --rig rig.yaml
+    --catheter catheter.yaml
     """
     from pipeline.config import Config
     from pipeline.run import run_recording
@@ -299,7 +338,8 @@ def run_cmd(
     cfg = Config.load(config)
     if no_mcap:
         cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"mcap": False})})
-    summary = run_recording(recording, out, cfg, progress=not quiet)
+    source = _recording_source(recording, image_topic, field_topic, rig, catheter)
+    summary = run_recording(source, out, cfg, progress=not quiet)
     _print_summary(summary, out)
     if summary["frames"] and not summary["processed"]:
         raise typer.Exit(1)  # nothing tracked: a script must not take this for success
@@ -368,6 +408,10 @@ def batch_cmd(
     chunk: int = typer.Option(16, "--chunk", min=1, help="frames per vision task"),
     config: Path | None = typer.Option(None, "--config", help="config TOML (default: built-in)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+    image_topic: list[str] = _IMAGE_TOPIC_OPT,
+    field_topic: str | None = _FIELD_TOPIC_OPT,
+    rig: Path | None = _RIG_OPT,
+    catheter: Path | None = _CATHETER_OPT,
 ) -> None:
     """Run many recordings on Dask; skip those already complete; write DIR/batch_summary.{csv,md}.
 
@@ -383,8 +427,9 @@ def batch_cmd(
         typer.echo(
             "--workers is ignored with --scheduler (the cluster has its own workers)", err=True
         )
+    sources = [_recording_source(r, image_topic, field_topic, rig, catheter) for r in recordings]
     outcomes = run_batch(
-        [str(r) for r in recordings],
+        [s if not isinstance(s, Path) else str(s) for s in sources],
         out,
         Config.load(config),
         scheduler=scheduler,
@@ -451,6 +496,10 @@ def serve_cmd(
         False, "--inputs-only", help="for a recording: stream its inputs, do not run"
     ),
     config: Path | None = typer.Option(None, "--config", "-c", help="config TOML for a live run"),
+    image_topic: list[str] = _IMAGE_TOPIC_OPT,
+    field_topic: str | None = _FIELD_TOPIC_OPT,
+    rig: Path | None = _RIG_OPT,
+    catheter: Path | None = _CATHETER_OPT,
 ) -> None:
     """Stream a run or a live run of a recording to the Foxglove app over WebSocket.
 
@@ -462,6 +511,7 @@ def serve_cmd(
     from pipeline.config import Config
     from pipeline.serve import serve
 
+    source = _recording_source(source, image_topic, field_topic, rig, catheter)
     serve(source, speed=speed, host=host, port=port, wait_s=wait, hold_s=hold, loop=loop,
           config=Config.load(config), inputs_only=inputs_only, echo=typer.echo)  # fmt: skip
 

@@ -4,7 +4,7 @@
 ``path`` and opens it with the first that can; there is no ``hasattr`` probing.
 """
 
-from pipeline.recording.base import RecordingFormat, RecordingReader
+from pipeline.recording.base import RecordingFormat, RecordingReader, RecordingSource
 from pipeline.recording.folder_writer import RecordingWriter, write_recording
 from pipeline.recording.registry import FORMATS, get_format, open_recording
 
@@ -12,6 +12,7 @@ __all__ = [
     "FORMATS",
     "RecordingFormat",
     "RecordingReader",
+    "RecordingSource",
     "RecordingWriter",
     "get_format",
     "open_recording",

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+import os
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -41,3 +42,30 @@ class RecordingFormat:
     # Why ``path`` is not of this format although it looks like it (e.g. a run's MCAP given as
     # a recording): a sharper error than "no format can read it". None: no opinion.
     why_not: Callable[[Path], str | None] | None = None
+    # Whether the format reads ``path`` given these reader options although ``can_open`` says
+    # no (an MCAP another tool wrote, opened with its image topics). None: never.
+    accepts: Callable[[Path, Mapping], bool] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class RecordingSource:
+    """A recording path with the options its reader needs, passed as one value.
+
+    ``open_recording(RecordingSource(path, {"image_topics": {...}, "rig": "rig.yaml"}))`` is
+    ``open_recording(path, image_topics=..., rig=...)``. It is path-like (``os.fspath`` gives
+    the path), so code that takes a recording path (``run_recording``, the run's fingerprint)
+    takes it too and hands it on to ``open_recording`` unchanged.
+    """
+
+    path: Path
+    options: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+        object.__setattr__(self, "options", dict(self.options))
+
+    def __fspath__(self) -> str:
+        return os.fspath(self.path)
+
+    def __str__(self) -> str:
+        return str(self.path)

@@ -129,7 +129,8 @@ def parse_raw_image(data) -> tuple[int, int, str, int, memoryview]:
 
 
 def raw_image_array(data, where: str) -> np.ndarray:
-    """A serialised RawImage as an owned, writable array (one copy of the pixels)."""
+    """A serialised RawImage as a writable array: a view into ``data`` when that is a writable
+    buffer holding the rows without padding (the store's decompressed chunks), else a copy."""
     w, h, enc, step, px = parse_raw_image(data)
     if enc not in ENCODINGS:
         raise ValueError(f"{where}: raw image encoding {enc!r} is not one this store writes")
@@ -137,13 +138,15 @@ def raw_image_array(data, where: str) -> np.ndarray:
     row = w * ch * np.dtype(dtype).itemsize
     if w <= 0 or h <= 0 or step < row or len(px) < step * h:
         raise ValueError(f"{where}: raw image of {len(px)} bytes does not hold {w}x{h} {enc}")
+    shape = (h, w, ch) if ch > 1 else (h, w)
+    stored = np.dtype(dtype).newbyteorder("<")  # RawImage data is little-endian (mono16)
+    aligned = np.frombuffer(px, np.uint8, count=1).ctypes.data % stored.itemsize == 0
+    if not px.readonly and step == row and aligned:
+        # no copy: saves ~0.3 ms an image; the array keeps the chunk's buffer alive
+        img = np.frombuffer(px, stored, count=w * h * ch).reshape(shape)
+        return img if stored == np.dtype(dtype) else img.astype(dtype)
     rows = np.frombuffer(px, np.uint8, count=step * h).reshape(h, step)[:, :row]
-    img = np.empty((h, w, ch) if ch > 1 else (h, w), dtype)
-    # RawImage data is little-endian (mono16); the copy makes the array own its memory
-    img.view(np.uint8).reshape(h, row)[...] = rows
-    if img.dtype.byteorder == ">":  # pragma: no cover - big-endian hosts only
-        img = img.byteswap()
-    return img
+    return np.ascontiguousarray(rows).view(stored).reshape(shape).astype(dtype)
 
 
 # ------------------------------------------------------------------------------------ reader
@@ -223,9 +226,10 @@ def _chunk_header(f, path: Path) -> tuple[int, int, int, int, str, int]:
 def _decompress(data: bytes, compression: str, usize: int, where: str) -> bytes:
     try:
         if compression == "lz4":
-            out = lz4.frame.decompress(data)
+            # a bytearray: writable, so the images can be views into it (raw_image_array)
+            out = lz4.frame.decompress(data, return_bytearray=True)
         elif compression == "zstd":
-            out = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+            out = bytearray(zstandard.ZstdDecompressor().decompress(data, max_output_size=usize))
         elif compression == "":
             out = data
         else:
@@ -297,9 +301,10 @@ def _index(path: Path):
             summary = None
         if summary is not None and summary.chunk_indexes:
             topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+            # the channels of a chunk, from its message indexes (None: not written, read it)
             chunks = [
                 (ci.chunk_start_offset, ci.message_start_time, ci.message_end_time,
-                 set(ci.message_index_offsets))
+                 set(ci.message_index_offsets) or None)
                 for ci in summary.chunk_indexes
             ]  # fmt: skip
             return topics, chunks, ""

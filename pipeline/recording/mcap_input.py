@@ -17,10 +17,18 @@ Layout of a cathtrack MCAP recording (``cathtrack-recording-mcap/1``):
     and ``/<camera>/mask`` (png, the exact silhouette) for synthetic recordings;
 * ``/<camera>/calibration`` and ``/tf`` once, so the file also plays in Foxglove.
 
-Other MCAPs holding camera images (a lab's own recorder) are read with options: ``rig=`` a rig
-file, ``meta=`` a ``recording.yaml``-like file, ``image_topics={camera: topic}`` and
-``field_topic=``. Frames are the ``log_time``s of the field topic; each needs one image per
-camera at the same ``log_time``.
+Other MCAPs holding camera images (a lab's own recorder, a ROS 2 bag) are read with options
+(``cathtrack run/batch/serve --image-topic CAM=TOPIC --field-topic TOPIC --rig RIG.yaml
+--catheter FILE``): ``image_topics={camera: topic}`` (``foxglove.RawImage`` /
+``foxglove.CompressedImage``, ROS 2 ``sensor_msgs/msg/Image`` / ``CompressedImage`` in CDR),
+``field_topic=`` (JSON ``{B_x, B_y, B_z}`` or ``{x, y, z}``, or any message with ``x, y, z``
+such as ``foxglove.Vector3`` / ``geometry_msgs/msg/Vector3``; tesla, world frame) or None for a
+vision-only recording, ``rig=`` a rig file, ``catheter=`` a catheter YAML or a
+``recording.yaml`` (which may also give ``T_world_base``, ``frame_rate_hz``), or ``meta=`` a
+whole ``recording.yaml``; backgrounds are attachments ``background_<camera>.png``. Frames are
+the ``log_time``s of the field topic (of the first
+camera's topic without one); each needs one image per camera at the same ``log_time``. The
+frame rate, if no file gives it, is the median spacing of those times.
 
 :func:`write_recording_mcap` converts any recording with images (a folder, for tests and for
 labs that want one file) into this layout; reading it back gives the same frames, bit for bit.
@@ -39,8 +47,8 @@ import yaml
 from calibration import Rig
 from pipeline.recording.base import RecordingFormat
 from pipeline.recording.catheter_yaml import catheter_from_dict, catheter_to_dict
-from pipeline.recording.folder_layout import GRADIENT_FORCE_COLUMNS
-from pipeline.types import Frame, FrameTruth
+from pipeline.recording.folder_layout import DEFAULT_T_WORLD_BASE, GRADIENT_FORCE_COLUMNS
+from pipeline.types import Catheter, Frame, FrameTruth
 
 MCAP_FORMAT = "cathtrack-recording-mcap/1"
 RECORDING_FORMAT = "cathtrack-recording/1"
@@ -60,14 +68,20 @@ def _matrix4(value, what: str, source: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ images
+COMPRESSED_IMAGE_SCHEMAS = ("foxglove.CompressedImage", "sensor_msgs/msg/CompressedImage")
+RAW_IMAGE_SCHEMAS = ("foxglove.RawImage", "sensor_msgs/msg/Image")
+
+
 def decode_image_message(msg, schema_name: str, where: str) -> np.ndarray:
-    """A decoded ``foxglove.CompressedImage`` / ``foxglove.RawImage`` as an OpenCV array."""
-    if schema_name == "foxglove.CompressedImage":
+    """A decoded image message as an OpenCV array: ``foxglove.CompressedImage`` /
+    ``foxglove.RawImage``, or ROS 2 ``sensor_msgs/msg/CompressedImage`` / ``Image`` (the same
+    fields; ROS adds ``is_bigendian``)."""
+    if schema_name in COMPRESSED_IMAGE_SCHEMAS:
         img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise ValueError(f"{where}: image data ({msg.format!r}) could not be decoded")
         return img
-    if schema_name == "foxglove.RawImage":
+    if schema_name in RAW_IMAGE_SCHEMAS:
         enc = msg.encoding.lower()
         types = {"mono8": (np.uint8, 1), "8uc1": (np.uint8, 1), "mono16": (np.uint16, 1),
                  "16uc1": (np.uint16, 1), "bgr8": (np.uint8, 3), "rgb8": (np.uint8, 3)}  # fmt: skip
@@ -80,7 +94,8 @@ def decode_image_message(msg, schema_name: str, where: str) -> np.ndarray:
         if step < row or len(data) < step * h:
             raise ValueError(f"{where}: raw image of {len(data)} bytes does not hold {w}x{h} {enc}")
         rows = np.frombuffer(data, np.uint8, count=step * h).reshape(h, step)[:, :row]
-        img = rows.copy().view(np.dtype(dtype).newbyteorder("<")).reshape(h, w, ch).astype(dtype)
+        order = ">" if getattr(msg, "is_bigendian", 0) else "<"  # foxglove: little-endian
+        img = rows.copy().view(np.dtype(dtype).newbyteorder(order)).reshape(h, w, ch).astype(dtype)
         if ch == 1:
             img = img[:, :, 0]
         elif enc == "rgb8":
@@ -105,7 +120,8 @@ class McapRecording:
         rig: str | os.PathLike | Rig | None = None,
         meta: str | os.PathLike | Mapping | None = None,
         image_topics: Mapping[str, str] | None = None,
-        field_topic: str = FIELD_TOPIC,
+        field_topic: str | None = FIELD_TOPIC,
+        catheter: str | os.PathLike | Catheter | None = None,
     ) -> None:
         from pipeline.logger.reader import read_attachments, read_metadata, read_summary
 
@@ -117,11 +133,18 @@ class McapRecording:
         summary = read_summary(self.path)
         attachments = read_attachments(self.path)
         self.metadata = read_metadata(self.path).get(METADATA_NAME, {})
-        if meta is None:
-            if "recording.yaml" not in attachments:
+        if meta is None and "recording.yaml" not in attachments:
+            # an MCAP another tool wrote: what the file does not say comes from the options
+            if catheter is None:
                 raise ValueError(
-                    f"{src}: no recording.yaml attachment; pass meta= a recording.yaml"
+                    f"{src}: no recording.yaml attachment: an MCAP that another tool wrote needs "
+                    "the catheter (--catheter FILE: a catheter YAML or a recording.yaml) and the "
+                    "rig (--rig RIG.yaml), or meta= a recording.yaml"
                 )
+            meta_d = {"format": RECORDING_FORMAT, "name": self.path.stem}
+            if image_topics:
+                meta_d["cameras"] = list(image_topics)
+        elif meta is None:
             meta_d = yaml.safe_load(attachments["recording.yaml"].decode("utf-8"))
         elif isinstance(meta, Mapping):
             meta_d = dict(meta)
@@ -148,20 +171,33 @@ class McapRecording:
             )
         else:
             raise ValueError(f"{src}: no rig (neither inline, nor a rig.yaml attachment, nor rig=)")
+        if isinstance(catheter, Catheter):
+            meta_d["catheter"] = catheter_to_dict(catheter)
+        elif catheter is not None:
+            meta_d.update(_catheter_file(Path(catheter)))
         if "catheter" not in meta_d:
             raise ValueError(f"{src}: recording.yaml has no catheter")
         self.catheter = catheter_from_dict(meta_d["catheter"], src)
-        self.T_world_base = _matrix4(meta_d.get("T_world_base"), "T_world_base", src)
+        self.T_world_base = _matrix4(
+            meta_d.get("T_world_base", DEFAULT_T_WORLD_BASE.tolist()), "T_world_base", src
+        )
+        self.field_topic = field_topic
+        self._rate_given = "frame_rate_hz" in meta_d
         try:
-            self.frame_rate_hz = float(meta_d["frame_rate_hz"])
-        except (KeyError, TypeError, ValueError):
+            self.frame_rate_hz = float(meta_d.get("frame_rate_hz", "nan"))
+        except (TypeError, ValueError):
             raise ValueError(f"{src}: recording.yaml needs a numeric frame_rate_hz") from None
         self.cameras = [str(c) for c in (meta_d.get("cameras") or self.rig.names)]
         missing = [c for c in self.cameras if c not in self.rig.cameras]
         if missing:
             raise ValueError(f"{src}: the rig lacks the cameras {missing} that the recording names")
         self.image_topics = dict(image_topics or {c: f"/{c}/image" for c in self.cameras})
-        self.field_topic = field_topic
+        unknown = [c for c in self.image_topics if c not in self.cameras]
+        if unknown:
+            raise ValueError(
+                f"{src}: image topics for camera(s) {unknown} that the recording does not have; "
+                f"cameras: {self.cameras}"
+            )
         g = meta_d.get("gravity_world")
         self.gravity_world = None if g is None else np.asarray(g, dtype=np.float64).reshape(3)
         self._backgrounds = {c: attachments.get(f"background_{c}.png") for c in self.cameras}
@@ -174,12 +210,29 @@ class McapRecording:
             ch.topic: summary.statistics.channel_message_counts.get(cid, 0)
             for cid, ch in summary.channels.items()
         }
-        if counts.get(field_topic, 0) == 0:
-            raise ValueError(f"{src}: no messages on the field topic {field_topic!r}")
-        for c, t in self.image_topics.items():
-            if counts.get(t, 0) == 0:
-                raise ValueError(f"{src}: camera {c!r}: no messages on {t!r}")
-        self._n = counts[field_topic]
+        topics = sorted(t for t, n in counts.items() if n)
+        if field_topic is not None and counts.get(field_topic, 0) == 0:
+            raise ValueError(
+                f"{src}: no messages on the field topic {field_topic!r}; topics: {topics}"
+            )
+        for c in self.cameras:
+            t = self.image_topics.get(c)
+            if t is None or counts.get(t, 0) == 0:
+                raise ValueError(
+                    f"{src}: camera {c!r}: no messages on {t!r} (--image-topic {c}=TOPIC); "
+                    f"topics: {topics}"
+                )
+        # frames are the field's messages, or the first camera's without a field topic
+        self._anchor = (
+            field_topic if field_topic is not None else self.image_topics[self.cameras[0]]
+        )
+        self._n = counts[self._anchor]
+        if not self._rate_given:
+            t = self.t_ns
+            dt = np.diff(t)
+            self.frame_rate_hz = (
+                1e9 / float(np.median(dt)) if dt.size and np.median(dt) > 0 else float("nan")
+            )
 
     def __len__(self) -> int:
         return self._n
@@ -201,18 +254,16 @@ class McapRecording:
         return np.array([t for _n, t in self._frame_times()], dtype=np.int64)
 
     def _frame_times(self) -> list[tuple[int, int]]:
-        if self._times is None:  # a foreign MCAP: one pass over the field topic
-            from pipeline.logger.reader import iter_decoded
+        if self._times is None:  # a foreign MCAP: one pass over the anchor topic, undecoded
+            from pipeline.logger.reader import iter_raw
 
-            self._times = [
-                (int(m.get("frame", k)) if isinstance(m, dict) else k, t)
-                for k, (_topic, t, m) in enumerate(iter_decoded(self.path, [self.field_topic]))
-            ]
+            times = [int(m.log_time) for _s, _c, m in iter_raw(self.path, [self._anchor])]
+            self._times = [(k, t) for k, t in enumerate(times)]
         return self._times
 
     def frame(self, i: int) -> Frame:
         """Frame at position ``i``; reads only the chunks that hold its acquisition time."""
-        from pipeline.logger.reader import _open, _reader
+        from pipeline.logger.reader import _open
 
         times = self._frame_times()
         n = len(times)
@@ -222,17 +273,24 @@ class McapRecording:
         t = times[i][1]
         group = self._new_group()
         with _open(self.path) as f:
-            reader = _reader(f)
+            reader = _make_reader(f)
             for schema, channel, _message, decoded in reader.iter_decoded_messages(
                 topics=self._topics(), starting_at=t, ending_at=t
             ):
                 self._add(group, schema, channel.topic, decoded)
-        if "field" not in group:
+        if not self._complete(group):
             raise ValueError(f"{self.path}: frame {times[i][0]} (t_ns={t}): no field message")
         return self._frame(i, t, group, times[i - 1][1] if i > 0 else None)
 
+    def _complete(self, group: dict) -> bool:
+        """Whether ``group`` is a frame (it holds the anchor topic's message)."""
+        if self.field_topic is not None:
+            return "field" in group
+        return self.cameras[0] in group.get("images", {})
+
     def _topics(self) -> list[str]:
-        t = [self.field_topic, TRUTH_TOPIC, *self.image_topics.values()]
+        t = [TRUTH_TOPIC, *self.image_topics.values()]
+        t += [] if self.field_topic is None else [self.field_topic]
         t += [f"/{c}/mask" for c in self.cameras]
         return t
 
@@ -241,7 +299,7 @@ class McapRecording:
 
     def _add(self, group: dict, schema, topic: str, decoded) -> None:
         if topic == self.field_topic:
-            group["field"] = decoded
+            group["field"] = _field_dict(decoded, f"{self.path}: {topic}")
         elif topic == TRUTH_TOPIC:
             group["truth"] = decoded
         elif topic in self._cam_of:
@@ -254,38 +312,42 @@ class McapRecording:
         return {t: c for c, t in self.image_topics.items()}
 
     def __iter__(self) -> Iterator[Frame]:
-        from pipeline.logger.reader import _open, _reader
+        from pipeline.logger.reader import _open
 
         group: dict = {}
         group_t = None
         index = 0
         last_t = None
         with _open(self.path) as f:
-            reader = _reader(f)
+            reader = _make_reader(f)
             for schema, channel, message, decoded in reader.iter_decoded_messages(
                 topics=self._topics(), log_time_order=True
             ):
                 t = int(message.log_time)
                 if group_t is not None and t != group_t:
-                    if "field" in group:
+                    if self._complete(group):
                         yield self._frame(index, group_t, group, last_t)
                         last_t = group_t
                         index += 1
                     group = {}
                 group_t = t
                 self._add(group, schema, channel.topic, decoded)
-            if "field" in group:
+            if self._complete(group):
                 yield self._frame(index, group_t, group, last_t)
 
     def _frame(self, index: int, t_ns: int, group: dict, last_t: int | None) -> Frame:
-        fld = group["field"]
+        # vision only (no field topic): the field is unknown, NaN
+        fld = group.setdefault("field", {"B_x": None, "B_y": None, "B_z": None})
         index = int(fld.get("frame", index))
         try:
             return self._build(index, t_ns, group, last_t)
         except ValueError as e:
             if self.on_bad_frame == "raise":
                 raise
-            B = np.array([fld.get(k, np.nan) for k in ("B_x", "B_y", "B_z")], dtype=np.float64)
+            B = np.array(
+                [np.nan if fld.get(k) is None else fld[k] for k in ("B_x", "B_y", "B_z")],
+                dtype=np.float64,
+            )
             return Frame(
                 index=index, t_ns=t_ns, images={}, field_world_T=B, status="dropped", reason=str(e)
             )
@@ -352,6 +414,51 @@ class McapRecording:
         )
 
 
+def _make_reader(f):
+    """An MCAP reader that decodes protobuf (foxglove), ROS 2 CDR and JSON messages."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+    from pipeline.logger.reader import JsonDecoderFactory
+
+    factories = [ProtobufDecoderFactory(), Ros2DecoderFactory(), JsonDecoderFactory()]
+    return make_reader(f, decoder_factories=factories)
+
+
+def _field_dict(msg, where: str) -> dict:
+    """A field message as ``{B_x, B_y, B_z, ...}`` (T): cathtrack's JSON, JSON ``{x, y, z}``, or
+    a message with ``x, y, z`` (foxglove.Vector3, geometry_msgs/msg/Vector3[Stamped])."""
+    if isinstance(msg, Mapping):
+        if "B_x" in msg:
+            return dict(msg)
+        if all(k in msg for k in "xyz"):
+            return {"B_x": msg["x"], "B_y": msg["y"], "B_z": msg["z"]}
+        raise ValueError(f"{where}: field message has neither B_x, B_y, B_z nor x, y, z")
+    vec = getattr(msg, "vector", msg)  # geometry_msgs/msg/Vector3Stamped
+    try:
+        return {"B_x": float(vec.x), "B_y": float(vec.y), "B_z": float(vec.z)}
+    except AttributeError:
+        raise ValueError(f"{where}: field message has no x, y, z") from None
+
+
+def _catheter_file(path: Path) -> dict:
+    """``catheter`` (and ``T_world_base``, ``frame_rate_hz``, ``gravity_world`` when given) from a
+    catheter YAML (the catheter's keys at the top or under ``catheter:``) or a recording.yaml."""
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"catheter file not found: {path}") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a readable YAML file: {e}") from None
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{path}: must be a mapping (a catheter YAML or a recording.yaml)")
+    if "catheter" not in data:
+        return {"catheter": dict(data)}
+    keys = ("catheter", "T_world_base", "frame_rate_hz", "gravity_world")
+    return {k: data[k] for k in keys if k in data}
+
+
 def _frame_times(data: bytes, src: str) -> list[tuple[int, int]]:
     rows = data.decode("utf-8").splitlines()
     if not rows or rows[0].split(",")[:2] != ["frame", "t_ns"]:
@@ -365,7 +472,8 @@ def _frame_times(data: bytes, src: str) -> list[tuple[int, int]]:
 
 
 def open_mcap_recording(path, **options) -> McapRecording:
-    """Open an MCAP recording (options: on_bad_frame, rig, meta, image_topics, field_topic)."""
+    """Open an MCAP recording (options: on_bad_frame, rig, meta, image_topics, field_topic,
+    catheter)."""
     return McapRecording(path, **options)
 
 
@@ -401,11 +509,17 @@ def _why_not(path: Path) -> str | None:
     return f"an MCAP without cathtrack recording metadata (format {found!r}, need {MCAP_FORMAT!r})"
 
 
+def _accepts(path: Path, options: Mapping) -> bool:
+    """An ``.mcap`` file opened with image topics: read it as a recording whoever wrote it."""
+    return path.is_file() and path.suffix.lower() == ".mcap" and bool(options.get("image_topics"))
+
+
 FORMAT = RecordingFormat(
     name="mcap",
     can_open=_can_open,
     open=open_mcap_recording,
     why_not=_why_not,
+    accepts=_accepts,
     description="images (foxglove CompressedImage/RawImage) and the field in one MCAP file",
 )
 

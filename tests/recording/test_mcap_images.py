@@ -276,3 +276,142 @@ def test_simulate_cli_refuses_an_unknown_format(tmp_path):
     )
     assert res.exit_code == 2 and "--format must be 'mcap' or 'png'" in res.output + res.stderr
     assert not (tmp_path / "x").exists()
+
+
+# ------------------------------------------- MCAP files other tools wrote, from the CLI
+IMAGE_MSGDEF = """std_msgs/Header header
+uint32 height
+uint32 width
+string encoding
+uint8 is_bigendian
+uint32 step
+uint8[] data
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+VECTOR3_MSGDEF = "float64 x\nfloat64 y\nfloat64 z\n"
+
+
+def _foxglove_mcap(rec, path: Path, with_field: bool = True) -> None:
+    """A lab's own MCAP: RawImage on one camera's topic, CompressedImage (PNG) on the other's,
+    the field as JSON {x, y, z}, backgrounds as attachments; no cathtrack metadata, rig or
+    catheter."""
+    import cv2
+    import foxglove
+    from foxglove import channels as fch
+    from foxglove import messages as fm
+
+    ctx = foxglove.Context()
+    with foxglove.open_mcap(path, context=ctx) as writer:
+        for cam in ("top", "side"):  # the empty scene, as attachments background_<camera>.png
+            bg = cv2.imencode(".png", rec.background(cam))[1].tobytes()
+            writer.attach(log_time=0, create_time=0, name=f"background_{cam}.png",
+                          media_type="image/png", data=bg)  # fmt: skip
+        top = fch.RawImageChannel("/cam0/image_raw", context=ctx)
+        side = fch.CompressedImageChannel("/cam1/image/compressed", context=ctx)
+        field = foxglove.Channel("/coils/field", schema={"type": "object"}, context=ctx)
+        for fr in rec:
+            t = fr.t_ns
+            a, b = fr.images["top"], fr.images["side"]
+            top.log(fm.RawImage(width=a.shape[1], height=a.shape[0], encoding="mono8",
+                                step=a.shape[1], data=a.tobytes()), log_time=t)  # fmt: skip
+            png = cv2.imencode(".png", b)[1].tobytes()
+            side.log(fm.CompressedImage(format="png", data=png), log_time=t)
+            if with_field:
+                B = fr.field_world_T
+                field.log({"x": float(B[0]), "y": float(B[1]), "z": float(B[2])}, log_time=t)
+
+
+def _options_args(tmp_path: Path, rec, field: bool = True) -> list[str]:
+    rec.rig.save(tmp_path / "rig.yaml")
+    args = ["--image-topic", "top=/cam0/image_raw", "--image-topic", "side=/cam1/image/compressed"]
+    args += ["--rig", str(tmp_path / "rig.yaml"), "--catheter", str(rec.path / "recording.yaml")]
+    return args + (["--field-topic", "/coils/field"] if field else [])
+
+
+def test_foreign_mcap_reads_the_same_frames(simulated, tmp_path):
+    from pipeline.recording import RecordingSource
+
+    png = open_recording(simulated[0])
+    path = tmp_path / "lab.mcap"
+    _foxglove_mcap(png, path)
+    opts = {"image_topics": {"top": "/cam0/image_raw", "side": "/cam1/image/compressed"},
+            "field_topic": "/coils/field", "rig": png.rig, "catheter": png.path / "recording.yaml"}  # fmt: skip
+    rec = open_recording(RecordingSource(path, opts))
+    assert rec.frame_rate_hz == pytest.approx(png.frame_rate_hz)
+    np.testing.assert_array_equal(rec.T_world_base, png.T_world_base)
+    assert len(rec) == len(png)
+    for a, b in zip(png, rec, strict=True):
+        assert (a.t_ns, b.status) == (b.t_ns, "ok")
+        np.testing.assert_array_equal(a.field_world_T, b.field_world_T)
+        for cam in ("top", "side"):
+            np.testing.assert_array_equal(a.images[cam], b.images[cam])
+    # vision only: no field topic, every frame keeps its images and a NaN field
+    vision = open_recording(path, image_topics=opts["image_topics"], field_topic=None,
+                            rig=png.rig, catheter=opts["catheter"])  # fmt: skip
+    frames = list(vision)
+    assert len(frames) == len(png) and all(np.isnan(f.field_world_T).all() for f in frames)
+    np.testing.assert_array_equal(frames[1].images["side"], png.frame(1).images["side"])
+    with pytest.raises(ValueError, match=r"camera 'side': no messages on '/nope'.*topics:"):
+        open_recording(path, image_topics={"top": "/cam0/image_raw", "side": "/nope"},
+                       field_topic=None, rig=png.rig, catheter=opts["catheter"])  # fmt: skip
+    with pytest.raises(ValueError, match=r"no recording\.yaml attachment.*--catheter"):
+        open_recording(path, image_topics=opts["image_topics"], rig=png.rig)
+
+
+def test_ros2_image_bag(simulated, tmp_path):
+    from mcap_ros2.writer import Writer
+
+    png = open_recording(simulated[0])
+    path = tmp_path / "bag.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        img_schema = w.register_msgdef("sensor_msgs/msg/Image", IMAGE_MSGDEF)
+        vec_schema = w.register_msgdef("geometry_msgs/msg/Vector3", VECTOR3_MSGDEF)
+        for fr in png:
+            for cam, topic in (("top", "/left/image"), ("side", "/right/image")):
+                a = fr.images[cam]
+                msg = {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": cam},
+                       "height": a.shape[0], "width": a.shape[1], "encoding": "mono8",
+                       "is_bigendian": 0, "step": a.shape[1], "data": a.tobytes()}  # fmt: skip
+                w.write_message(topic, img_schema, msg, log_time=fr.t_ns)
+            B = fr.field_world_T
+            w.write_message("/field_T", vec_schema, {"x": B[0], "y": B[1], "z": B[2]},
+                            log_time=fr.t_ns)  # fmt: skip
+        w.finish()
+    rec = open_recording(path, image_topics={"top": "/left/image", "side": "/right/image"},
+                         field_topic="/field_T", rig=png.rig, catheter=png.path / "recording.yaml")  # fmt: skip
+    for a, b in zip(png, rec, strict=True):
+        np.testing.assert_array_equal(a.field_world_T, b.field_world_T)
+        for cam in ("top", "side"):
+            np.testing.assert_array_equal(a.images[cam], b.images[cam])
+
+
+def test_cli_runs_a_foreign_mcap(simulated, tmp_path):
+    png = open_recording(simulated[0])
+    path = tmp_path / "lab.mcap"
+    _foxglove_mcap(png, path)
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(CONFIG_TOML)
+    base = ["run", str(path), "-c", str(cfg), "-q"]
+    res = CliRunner().invoke(
+        app, [*base, "--out", str(tmp_path / "r"), *_options_args(tmp_path, png)]
+    )
+    assert res.exit_code == 0, res.output
+    summary = __import__("json").loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["frames"] == 3 and summary["processed"] == 3
+    # without the options the file is not a recording, and the error says what is missing
+    res = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "without cathtrack recording metadata" in res.stderr
+    # the options are for MCAP files: a recording folder refuses them clearly
+    res = CliRunner().invoke(app, ["run", str(simulated[0]), "--out", str(tmp_path / "r3"), "-q",
+                                   *_options_args(tmp_path, png)])  # fmt: skip
+    assert res.exit_code == 2 and "takes no option" in res.stderr
+    res = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "r4"), "--rig", "x.yaml"])
+    assert res.exit_code == 2 and "need --image-topic" in res.stderr
