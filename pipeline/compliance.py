@@ -22,6 +22,13 @@ Identification then pairs ``theta_vision[f]`` with ``field[f - delay]``.
 
 Confidence intervals: a moving-block bootstrap over frames (blocks keep the serial correlation
 of a recording), percentile intervals.
+
+When the data cannot identify the stiffness, :func:`identify` says why, in a ``ValueError``
+that starts with the reason: ``too few frames``, ``no magnetic torque`` (the field does not
+bend the chain measurably, e.g. a field along the tip so that m x B = 0: the angles then do
+not depend on the stiffness), or ``degenerate excitation`` (a field that does not change, so no
+delay can be found; a joint axis whose angle does not vary beyond its noise, which a cubic law
+cannot be fitted to).
 """
 
 from __future__ import annotations
@@ -36,6 +43,13 @@ import yaml
 from pipeline.prbm import Prbm
 
 FORMAT = "cathtrack-compliance/1"
+
+# Fewest frame pairs (angles and field both finite, after the delay shift) identify() takes:
+# one or two unknowns per joint axis and the delay, against noisy angles.
+MIN_FRAMES = 10
+# A field that bends the chain (at the prior stiffness) by less than this, or less than the
+# angles' frame-to-frame noise, carries no torque information.
+MIN_RESPONSE_RAD = 1e-6
 
 
 @dataclass(frozen=True)
@@ -197,7 +211,7 @@ def fit_stiffness(
     need = 2 if cubic else 1
     if th.shape[0] < need + 1:
         raise ValueError(
-            f"identification needs at least {need + 1} valid frames, got {th.shape[0]}"
+            f"too few frames: {th.shape[0]} valid, identification needs at least {need + 1}"
         )
     K1 = np.zeros((n, 2))
     K3 = np.zeros((n, 2))
@@ -212,7 +226,8 @@ def fit_stiffness(
             s = np.linalg.svd(X, compute_uv=False)
             if s[-1] <= 1e-14 * max(s[0], 1e-300):
                 raise ValueError(
-                    f"joint {i} axis {'xy'[a]}: the angles do not vary; stiffness is not identifiable"
+                    f"degenerate excitation: joint {i} axis {'xy'[a]}: the angles do not vary; "
+                    "its stiffness is not identifiable"
                 )
             coef = np.linalg.pinv(X) @ ta[:, i, a]  # Moore-Penrose (appendix .1)
             if cubic and monotone_margin > 0:
@@ -340,6 +355,11 @@ def refine_output_error(
         lo = np.concatenate([lo, k3_lo])
         hi = np.concatenate([hi, np.full(m, np.inf)])
     r0 = resid(p0)
+    if not np.all(np.isfinite(r0)):
+        raise ValueError(
+            "output-error identification: the PRBM has no finite equilibrium at the "
+            "equation-error stiffness, its start; use method='pinv'"
+        )
     # Two rounds: the robust scale of the start (equation-error) residuals is inflated by its
     # bias; the second round uses the scale of the first round's residuals.
     x = p0
@@ -364,9 +384,11 @@ def refine_output_error(
         s2 = float(np.mean(np.minimum(sol.fun**2, (3 * scale) ** 2)))
         cov = np.linalg.pinv(J.T @ J) * s2
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-        ci1 = np.stack(
-            [np.exp(sol.x[:m] - 1.96 * sd[:m]), np.exp(sol.x[:m] + 1.96 * sd[:m])], -1
-        ).reshape(-1, 2, 2)
+        # The interval of log K1, cut to the box the fit is held in (a joint axis the data
+        # hardly constrain has a huge sd: its interval is the box, not an overflow of exp).
+        log_lo = np.clip(sol.x[:m] - 1.96 * sd[:m], lo[:m], hi[:m])
+        log_hi = np.clip(sol.x[:m] + 1.96 * sd[:m], lo[:m], hi[:m])
+        ci1 = np.stack([np.exp(log_lo), np.exp(log_hi)], -1).reshape(-1, 2, 2)
         if cubic:
             ci3 = np.stack([K3n - 1.96 * sd[m:], K3n + 1.96 * sd[m:]], -1).reshape(-1, 2, 2)
     except np.linalg.LinAlgError:
@@ -378,6 +400,89 @@ def refine_output_error(
         "output_error_evaluations": int(sol.nfev),
     }
     return K1n.reshape(-1, 2), K3n.reshape(-1, 2), ci1, ci3, info
+
+
+def _angle_noise_rad(theta: np.ndarray) -> np.ndarray:
+    """The angles' frame-to-frame scatter (rad) per joint axis (n, 2): the standard deviation
+    of first differences over consecutive finite frames, / sqrt(2) (white noise doubles in a
+    difference; slow motion hardly enters). 0 without two consecutive frames."""
+    d = np.diff(theta, axis=0)
+    ok = np.all(np.isfinite(d), axis=(1, 2))
+    if ok.sum() < 2:
+        return np.zeros(theta.shape[1:])
+    return np.std(d[ok], axis=0) / np.sqrt(2.0)
+
+
+def _no_torque_reason(model: Prbm, theta0: np.ndarray, B: np.ndarray, T_world_base) -> str:
+    """Why the field exerts no torque: zero, no dipole, along the tip's axis, or too weak."""
+    b = np.linalg.norm(B, axis=1)
+    if model.dipole_Am2 == 0:
+        return "the catheter has no magnetic dipole"
+    if not np.any(b > 0):
+        return "the field is zero in every frame"
+    # the angle between the field and the tip of the shape without the field's torque
+    angles = [
+        np.degrees(np.arccos(np.clip(model.tip_pose(th, T_world_base)[:3, 2] @ Bf / bf, -1, 1)))
+        for th, Bf, bf in zip(theta0, B, b, strict=True)
+        if bf > 0
+    ]
+    worst = float(min(max(angles), 180.0 - min(angles)))
+    if worst < 1.0:
+        return f"the field lies along the tip's axis in every frame (within {worst:.2g} deg: m x B = 0)"
+    return f"the field is too weak (at most {1e3 * b.max():.3g} mT)"
+
+
+def _check_identifiable(model, th, B, gravity_world, T_world_base, grad, auto_delay, min_frames):
+    """Refuse data that cannot identify the stiffness, with the reason (module docstring).
+
+    Returns the prior's predicted angles on the frames with a finite field (for the delay
+    estimate) and the angles' noise per joint axis.
+    """
+    finite_B = np.all(np.isfinite(B), axis=1)
+    valid = np.all(np.isfinite(th), axis=(1, 2)) & finite_B
+    if valid.sum() < min_frames:
+        raise ValueError(
+            f"too few frames: {int(valid.sum())} with finite angles and field; "
+            f"identification needs at least {min_frames}"
+        )
+    noise = _angle_noise_rad(th)
+    floor = max(float(noise.max()), MIN_RESPONSE_RAD)
+    g = None if grad is None else grad[finite_B]
+    pred, _, _ = model.solve_sequence(B[finite_B], gravity_world, T_world_base, g)
+    unloaded, _, _ = model.solve_sequence(np.zeros((int(finite_B.sum()), 3)), gravity_world,
+                                          T_world_base, g)  # fmt: skip
+    bend = float(np.abs(pred - unloaded).max())
+    if bend <= floor:
+        why = _no_torque_reason(model, unloaded, B[finite_B], T_world_base)
+        raise ValueError(
+            f"no magnetic torque: {why}; the field bends the chain by at most {bend:.2g} rad "
+            f"(prior stiffness), not more than the angles' noise ({float(noise.max()):.2g} rad), "
+            "so the angles do not depend on the stiffness: the recording needs a field across "
+            "the tip"
+        )
+    if auto_delay:
+        spread = float(np.sqrt(np.mean((pred - pred.mean(axis=0)) ** 2)))
+        if spread <= floor:
+            raise ValueError(
+                "degenerate excitation: the field is nearly the same in every frame (the shape it "
+                f"predicts varies by {spread:.2g} rad RMS, not more than the angles' noise "
+                f"{float(noise.max()):.2g} rad), so the delay between field and shape cannot be "
+                "estimated: give it (delay=N frames, `cathtrack identify --delay N`) or record a "
+                "field that moves"
+            )
+    return pred, noise
+
+
+def _check_cubic_excitation(th_ok: np.ndarray, noise: np.ndarray) -> None:
+    """The cubic law (eq. 2.36) separates K1 from K3 only over a range of angles: each joint
+    axis must vary by more than twice its frame-to-frame noise."""
+    spread = np.std(th_ok, axis=0)
+    for i, a in zip(*np.nonzero(spread <= np.maximum(2.0 * noise, MIN_RESPONSE_RAD)), strict=True):
+        raise ValueError(
+            f"degenerate excitation: joint {i} axis {'xy'[a]}: its angle varies by "
+            f"{spread[i, a]:.2g} rad RMS, not more than twice its noise ({noise[i, a]:.2g} rad); "
+            "the cubic law needs angles over a range (identify the linear one)"
+        )
 
 
 def identify(
@@ -395,6 +500,7 @@ def identify(
     seed: int = 0,
     monotone_margin: float = 1.5,
     method: str = "pinv",
+    min_frames: int = MIN_FRAMES,
 ) -> ComplianceModel:
     """Identify joint stiffness from a recording's vision angles (F, n, 2) and fields (F, 3).
 
@@ -407,6 +513,9 @@ def identify(
     there and refines by :func:`refine_output_error` (angles predicted by the PRBM against the
     vision angles, robust loss): unbiased by vision noise in the regressor and robust to the
     fitter's outliers. Its intervals come from the Jacobian (no bootstrap).
+
+    Raises ``ValueError`` naming the reason when the data cannot identify the stiffness (too
+    few frames, no magnetic torque, degenerate excitation; see the module docstring).
     """
     if method not in ("pinv", "output"):
         raise ValueError(f"method must be 'pinv' or 'output', got {method!r}")
@@ -416,24 +525,31 @@ def identify(
         if gradient_forces_world_N is None
         else np.asarray(gradient_forces_world_N, dtype=np.float64)
     )
-    if delay == "auto":
+    auto = delay == "auto"
+    if auto:
         valid_B = np.all(np.isfinite(B), axis=1)
         if not valid_B.all():
             raise ValueError(
                 f"fields_world_T has non-finite values in frame {int(np.flatnonzero(~valid_B)[0])}"
             )
-        pred, _, _ = model.solve_sequence(B, gravity_world, T_world_base, grad)
-        d = estimate_delay(pred, th, max_delay)
-    else:
-        d = int(delay)
+    pred, noise = _check_identifiable(
+        model, th, B, gravity_world, T_world_base, grad, auto, min_frames
+    )
+    d = estimate_delay(pred, th, max_delay) if auto else int(delay)
     th_s, B_s, grad_s = shift_pairs(th, B, d, grad)
     tau = joint_torques(model, th_s, B_s, gravity_world, T_world_base, grad_s)
+    ok = np.all(np.isfinite(th_s), axis=(1, 2)) & np.all(np.isfinite(tau), axis=(1, 2))
+    if ok.sum() < min_frames:
+        raise ValueError(
+            f"too few frames: {int(ok.sum())} with finite angles and field after the {d}-frame "
+            f"delay shift; identification needs at least {min_frames}"
+        )
+    th_ok, tau_ok = th_s[ok], tau[ok]
+    if cubic:
+        _check_cubic_excitation(th_ok, noise)
     K1, K3, cond, cpj, res, bounded = fit_stiffness(
         th_s, tau, cubic, monotone_margin, return_bounded=True
     )
-
-    ok = np.all(np.isfinite(th_s), axis=(1, 2)) & np.all(np.isfinite(tau), axis=(1, 2))
-    th_ok, tau_ok = th_s[ok], tau[ok]
     F = th_ok.shape[0]
     ci1 = ci3 = None
     extra = {}

@@ -123,7 +123,10 @@ def test_bad_input_raises(tmp_path):
         identify(prior, np.zeros((10, 4, 2)), np.zeros((10, 3)), G, T_WB, delay=0)
     with pytest.raises(ValueError, match="fields_world_T"):
         identify(prior, np.zeros((10, N, 2)), np.zeros((9, 3)), G, T_WB, delay=0)
-    with pytest.raises(ValueError, match="do not vary"):
+    across = np.tile([0.0, 0.03, 0.0], (10, 1))  # a torque, but angles that never move
+    with pytest.raises(ValueError, match=r"degenerate excitation: joint 0 axis x.*do not vary"):
+        identify(prior, np.zeros((10, N, 2)), across, G, T_WB, delay=0, bootstrap=0)
+    with pytest.raises(ValueError, match="no magnetic torque: the field is zero"):
         identify(prior, np.zeros((10, N, 2)), np.zeros((10, 3)), G, T_WB, delay=0, bootstrap=0)
     bad = tmp_path / "x.yaml"
     bad.write_text("format: other\n")
@@ -165,3 +168,73 @@ def test_output_error_identification_resists_vision_outliers():
     assert np.all(lo < out.linear_Nm_per_rad) and np.all(out.linear_Nm_per_rad < hi)
     assert out.meta["method"] == "output"
     assert out.meta["output_error_rms_rad"] <= out.meta["output_error_rms_rad_before"]
+
+
+# ------------------------------------------------- identification says why it cannot
+
+
+def _tangent_fields(F, model, gravity):
+    """A field of varying magnitude along the tip of the catheter's shape under its weight
+    alone (straight without gravity): m x B = 0 there in every frame, so that shape is the
+    equilibrium whatever the stiffness and the field's magnitude."""
+    sag = model.solve(np.zeros(3), gravity, T_WB)
+    mag = 0.03 * (0.5 + 0.5 * np.sin(np.arange(F) / 7.0))
+    return mag[:, None] * sag.T_world_tip[:3, 2][None, :]
+
+
+def _identify_strictly(*args, **kw):
+    """identify() with every warning an error (no overflow, no scipy message on the way)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return identify(*args, **kw)
+
+
+@pytest.mark.parametrize("method", ["pinv", "output"])
+@pytest.mark.parametrize("cubic", [False, True])
+@pytest.mark.parametrize("gravity", [np.zeros(3), G], ids=["no-gravity", "gravity"])
+def test_no_magnetic_torque_is_the_reason_given(method, cubic, gravity):
+    """Field along the tip tangent: the angles (vision noise on the straight or sagging
+    catheter) do not depend on the stiffness. Was: a negative stiffness (pinv), the prior
+    returned as if identified (output), or raw scipy messages and an overflow warning."""
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    fields = _tangent_fields(200, prior, gravity)
+    theta, _, _ = prior.solve_sequence(fields, gravity, T_WB)
+    noisy = theta + 1e-3 * np.random.default_rng(2).standard_normal(theta.shape)
+    with pytest.raises(ValueError, match=r"no magnetic torque.*along the tip"):
+        _identify_strictly(
+            prior, noisy, fields, gravity, T_WB, cubic=cubic, method=method, bootstrap=20
+        )
+
+
+@pytest.mark.parametrize("method", ["pinv", "output"])
+@pytest.mark.parametrize("delay", ["auto", 0])
+def test_too_few_frames_is_the_reason_given(method, delay):
+    lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
+    theta, fields = _synthetic(3, lin)
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    with pytest.raises(ValueError, match=r"too few frames: 3 .* at least 10"):
+        _identify_strictly(prior, theta, fields, G, T_WB, delay=delay, method=method)
+
+
+@pytest.mark.parametrize("method", ["pinv", "output"])
+@pytest.mark.parametrize("cubic", [False, True])
+def test_the_same_field_in_every_frame_is_a_degenerate_excitation(method, cubic):
+    """One field held for the whole recording: no delay can be found (nothing moves), and a
+    cubic law needs angles that vary; the linear stiffness of a given delay is identified
+    from the one equilibrium (K1 = tau / theta, exact without noise)."""
+    lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
+    fields = np.repeat(_helix_fields(1), 100, axis=0)
+    truth = Prbm.from_catheter(_catheter(), N, "start", compliance=lin)
+    theta, _, _ = truth.solve_sequence(fields, G, T_WB)
+    noisy = theta + 1e-3 * np.random.default_rng(4).standard_normal(theta.shape)
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    with pytest.raises(ValueError, match=r"degenerate excitation: the field .* same"):
+        _identify_strictly(prior, noisy, fields, G, T_WB, cubic=cubic, method=method)
+    if cubic:
+        with pytest.raises(ValueError, match=r"degenerate excitation: joint 0 axis x"):
+            _identify_strictly(prior, noisy, fields, G, T_WB, cubic=True, delay=0, method=method)
+    else:
+        est = _identify_strictly(prior, theta, fields, G, T_WB, delay=0, method=method)
+        np.testing.assert_allclose(est.linear_Nm_per_rad, lin.linear_Nm_per_rad, rtol=1e-6)

@@ -108,3 +108,35 @@ def test_identify_from_the_true_centreline_keeps_the_frame_rate(helix, tmp_path)
     assert res.exit_code == 0, res.output
     meta = yaml.safe_load(out.read_text())["meta"]
     assert meta["frame_rate_hz"] == pytest.approx(5.0) and meta["source"] == "truth"
+
+
+def test_a_run_notes_why_it_cannot_identify():
+    """A field along the tip's axis (m x B = 0): the run leaves the identified estimators out
+    with the reason as its note, and no warning on the way."""
+    import warnings
+
+    from pipeline.config import Config
+    from pipeline.estimators import build_estimators
+
+    cat = bigmag_catheter()
+    model = Prbm.from_catheter(cat, 5, placement="start")  # [fitting] n_links = 5
+    T = T_WORLD_BASE_DEFAULT
+    rec = SimpleNamespace(
+        catheter=cat, T_world_base=T, gravity_world=np.zeros(3), frame_rate_hz=10.0
+    )
+    B = (0.012 + 0.006 * np.sin(np.arange(120) / 5.0))[:, None] * T[:3, 2][None, :]
+    theta, _, _ = model.solve_sequence(B, rec.gravity_world, T)
+    theta = theta + 1e-3 * np.random.default_rng(3).standard_normal(theta.shape)
+    vision = [
+        SimpleNamespace(field_world_T=b, gradient_force_world_N=None, t_ns=f * 100_000_000)
+        for f, b in enumerate(B)
+    ]
+    fits = [SimpleNamespace(centerline_world=None, theta=th) for th in theta]
+    notes: list[str] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        estimators = build_estimators(rec, vision, fits, Config(), log=notes.append)
+    assert [e.name for e in estimators] == ["prbm_initial", "prbm_physics"]
+    assert len(notes) == 1 and notes[0].startswith(
+        "identified estimators skipped: no magnetic torque: the field lies along the tip's axis"
+    ), notes
