@@ -73,8 +73,10 @@ class SegmentationConfig(_Section):
         2.5, ge=0, description="the growth threshold is never below this (DN)"
     )
     coarse_factor: int = Field(
-        4, ge=1, description="detection on f x f block means (noise f times lower), then full "
-        "resolution in the box found"
+        4,
+        ge=1,
+        description="detection on f x f block means (noise f times lower), then full "
+        "resolution in the box found",
     )
     stats_band_step: int = Field(
         8, ge=1, description="gain, offset and noise from every this-many-th row of blocks"
@@ -95,12 +97,17 @@ class SegmentationConfig(_Section):
         4.0, ge=0, description="the most smoothing (Gaussian sigma, px) of the difference"
     )
     shadow_radius_tubes: float = Field(
-        1.2, ge=0, description="with a tube prior, the edge is at half the contrast within "
-        "this many tube widths (a shadow beside the body falls below it)"
+        1.2,
+        ge=0,
+        description="with a tube prior, the edge is at half the contrast within "
+        "this many tube widths (a shadow beside the body falls below it)",
     )
     min_contrast_of_main: float = Field(
-        0.5, ge=0, le=1, description="keep another component only if its mean contrast is at "
-        "least this share of the body's (a detached shadow is fainter)"
+        0.5,
+        ge=0,
+        le=1,
+        description="keep another component only if its mean contrast is at "
+        "least this share of the body's (a detached shadow is fainter)",
     )
     blur_px: int = Field(
         0, ge=0, description="Gaussian blur kernel (odd px, 0 = off) before the threshold"
@@ -395,6 +402,24 @@ class QualityConfig(_Section):
     )
 
 
+class TrackingConfig(_Section):
+    """Frame-to-frame tracking in the vision chain (pipeline/vision.py, issue 15): the next
+    frame starts from this one. Off by default so that every frame of a run is independent
+    (batch chunks equal a sequential run); ``cathtrack live`` turns it on."""
+
+    warm_start: bool = Field(
+        False,
+        description="refine from the previous frame's shape, skipping carving, filtering and "
+        "the cloud fit, while its refinements hold (a refused one re-runs the full chain)",
+    )
+    roi_margin_px: int = Field(
+        48, ge=8, description="segment only the previous silhouettes' boxes grown by this"
+    )
+    full_every: int = Field(
+        30, ge=1, description="the full chain on every N-th frame even when tracking holds"
+    )
+
+
 class PrbmConfig(_Section):
     """Pseudo-rigid-body model (pipeline/prbm.py, thesis §2.8)."""
 
@@ -452,6 +477,7 @@ class Config(_Section):
     ultrasound: UltrasoundConfig = UltrasoundConfig()
     fitting: FittingConfig = FittingConfig()
     quality: QualityConfig = QualityConfig()
+    tracking: TrackingConfig = TrackingConfig()
     prbm: PrbmConfig = PrbmConfig()
     observers: ObserverConfig = ObserverConfig()
     logging: LoggingConfig = LoggingConfig()

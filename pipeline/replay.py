@@ -79,14 +79,16 @@ def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
         "truth_centerline_world": fr.truth_centerline_world,
         "references": dict(references or {}),
     }
-    if fr.cloud_world is None:
+    warm = fr.cloud_world is None and fr.centerline_refined_world is not None
+    if fr.cloud_world is None and not warm:
         reason = fr.reason or "no filtered cloud in the run's MCAP"
         return VisionOutput(status="dropped", reason=reason, **common)
-    cloud = Cloud(np.asarray(fr.cloud_world, dtype=np.float64), voxel_m=chain.grid.voxel_m)
-    try:
-        fit = chain.fit(cloud)
-    except ValueError as e:
-        return VisionOutput(status="dropped", reason=str(e), **common)
+    if not warm:  # a warm-started frame ([tracking] warm_start) has no cloud, only its shape
+        cloud = Cloud(np.asarray(fr.cloud_world, dtype=np.float64), voxel_m=chain.grid.voxel_m)
+        try:
+            fit = chain.fit(cloud)
+        except ValueError as e:
+            return VisionOutput(status="dropped", reason=str(e), **common)
     if fr.centerline_refined_world is not None:  # the silhouettes' centreline: logged
         fit = chain.fit_centreline(fr.centerline_refined_world)
     elif fr.tip_refined_world is not None:  # the run's silhouette tip: an image stage, logged
@@ -104,7 +106,7 @@ def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
         reason="",
         gradient_force_world_N=force,
         fit=fit,
-        cloud_world=np.asarray(fr.cloud_world, dtype=np.float32),
+        cloud_world=None if warm else np.asarray(fr.cloud_world, dtype=np.float32),
         tip_refined_world=fr.tip_refined_world,
         centerline_refined_world=fr.centerline_refined_world,
         **common,

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from pipeline.carving import Grid, carve
@@ -63,9 +64,9 @@ class VisionTrace:
     """What flowed between the stages of one frame (the validation protocols read it)."""
 
     silhouettes: Silhouettes | None
-    carved: Cloud
-    filtered: Cloud
-    fit: LinkFit  # the cloud's fit, before refinement
+    carved: Cloud | None  # None on a warm-started frame (no cloud: refined from the last)
+    filtered: Cloud | None
+    fit: LinkFit  # the cloud's fit (or the previous frame's shape), before refinement
     refinement: Refinement | None
 
 
@@ -89,6 +90,7 @@ class VisionChain:
         c = self.config.carving
         self.grid = Grid(np.array(c.lo_m), np.array(c.hi_m), c.voxel_m)
         self.cameras = list(self.cameras)
+        self._track: _Track | None = None  # the last good frame ([tracking] warm_start)
 
     @classmethod
     def from_config(
@@ -144,6 +146,11 @@ class VisionChain:
     def fit(self, cloud: Cloud, fitting: FittingConfig | None = None) -> LinkFit:
         """The rigid-link fit of a (filtered) cloud (thesis §2.4)."""
         return fit_links(cloud, fitting or self.config.fitting, self.T_world_base, self.catheter)
+
+    def fit_sections(self, centres: Cloud, fitting: FittingConfig | None = None) -> LinkFit:
+        """The link fit of section centres (the ultrasound sweep, pipeline/ultrasound.py): the
+        catheter's magnet is not seen by the probe, so its dimensions do not apply."""
+        return fit_links(centres, fitting or self.config.fitting, self.T_world_base)
 
     def fit_centreline(
         self, centreline_world: np.ndarray, fitting: FittingConfig | None = None
@@ -239,6 +246,9 @@ class VisionChain:
         """:meth:`process` and what flowed between the steps (None for a dropped frame)."""
         log = logger or NullLogger()
         timer = StageTimer()
+        warm = self._warm_start(frame, log, timer, keep_images)
+        if warm is not None:
+            return warm
         try:
             _check_inputs(frame)
             sil, carved = self._step_cloud(frame, log, timer)
@@ -262,7 +272,64 @@ class VisionChain:
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
+        self._remember(out, sil, ref, full=True)
         return out, VisionTrace(sil, carved, filtered, fit, ref)
+
+    # ------------------------------------------------------------------------- tracking
+
+    def _warm_start(self, frame: Frame, log: Logger, timer: StageTimer, keep_images: bool):
+        """The frame refined from the previous frame's shape inside the previous silhouettes'
+        boxes ([tracking] warm_start), or None when the full chain must run: no good previous
+        frame, the N-th frame, the catheter at a box's edge (it moved out), a refused
+        refinement, or a frame that is not ``ok``. What is kept from a full-chain frame is
+        only its final shape and boxes, so a warm frame is as good as its refinement."""
+        tr, cfg = self._track, self.config.tracking
+        if not cfg.warm_start or tr is None or frame.status != "ok" or not frame.images:
+            return None
+        if tr.since_full + 1 >= cfg.full_every or self.background is None:
+            return None
+        try:
+            with timer("segmentation"):
+                sil = segment(
+                    frame.images,
+                    self.background.for_frame(frame),
+                    self.config.segmentation,
+                    roi=tr.boxes,
+                )
+        except ValueError:
+            return None
+        if any(_touches_box(sil.masks[c], tr.boxes[c]) for c in self.cameras):
+            return None  # the catheter reaches the box's edge: search the whole image
+        ref = self.refine(tr.fit, sil.masks, timer=timer)
+        if ref.reasons or ref.centreline is None:
+            return None
+        with timer("quality"):
+            judged = self.assess(ref.fit, sil, ())
+        if judged.quality != "ok":
+            return None  # the full chain judges this frame
+        self.log_images(frame, sil, log)
+        out = _output(frame, sil, None, None, ref.fit, ref, timer, judged)
+        out = replace(out, metrics={**out.metrics, "warm_start": 1.0})
+        if keep_images:
+            previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
+            out = replace(out, previews=previews)
+        self._remember(out, sil, ref, full=False)
+        return out, VisionTrace(sil, None, None, tr.fit, ref)
+
+    def _remember(self, out: VisionOutput, sil, ref, *, full: bool) -> None:
+        """Keep a good frame's shape and boxes for the next frame's warm start."""
+        if not self.config.tracking.warm_start:
+            return
+        if out.quality != "ok" or sil is None or ref is None or ref.centreline is None:
+            self._track = None
+            return
+        m = self.config.tracking.roi_margin_px
+        boxes = {c: _grown_box(sil.masks[c], m) for c in self.cameras}
+        if any(b is None for b in boxes.values()):
+            self._track = None
+            return
+        since = 0 if full else self._track.since_full + 1
+        self._track = _Track(out.fit, boxes, since)
 
     def _step_cloud(self, frame: Frame, log: Logger, timer: StageTimer):
         """(silhouettes or None, carved cloud): carved from the images, or the cloud a
@@ -297,6 +364,40 @@ class VisionChain:
             logger.image(frame.t_ns, cam, sil.masks[cam], kind="mask", frame_index=frame.index)
 
 
+@dataclass(frozen=True)
+class _Track:
+    """What a warm start takes from the last good frame."""
+
+    fit: LinkFit  # its final (refined) shape
+    boxes: dict[str, tuple[int, int, int, int]]  # per camera (x0, y0, x1, y1) px
+    since_full: int  # frames since the last full-chain frame
+
+
+def _grown_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | None:
+    """The mask's bounding box grown by ``margin_px``, clipped to the image; None if empty."""
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
+    if w == 0 or h == 0:
+        return None
+    H, W = mask.shape
+    return (max(x - margin_px, 0), max(y - margin_px, 0), min(x + w + margin_px, W), min(y + h + margin_px, H))  # fmt: skip
+
+
+def _touches_box(mask: np.ndarray, box: tuple[int, int, int, int]) -> bool:
+    """Whether the mask reaches an edge of the box that is not the image's edge."""
+    x0, y0, x1, y1 = box
+    H, W = mask.shape
+    edges = []
+    if x0 > 0:
+        edges.append(mask[y0:y1, x0])
+    if x1 < W:
+        edges.append(mask[y0:y1, x1 - 1])
+    if y0 > 0:
+        edges.append(mask[y0, x0:x1])
+    if y1 < H:
+        edges.append(mask[y1 - 1, x0:x1])
+    return any(bool(e.any()) for e in edges)
+
+
 def _check_inputs(frame: Frame) -> None:
     """Raise _Dropped for a frame the reader could not load. The field plays no part in
     vision: a frame without one (NaN) is tracked, and only the model-based estimators skip
@@ -327,11 +428,9 @@ def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> 
 
 
 def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -> VisionOutput:
-    metrics = {
-        "n_carved": float(len(carved)),
-        "n_filtered": float(len(filtered)),
-        "fit_residual_rms_m": fit.residual_rms_m,
-    }
+    metrics = {"fit_residual_rms_m": fit.residual_rms_m}
+    if carved is not None:  # a warm-started frame has no cloud
+        metrics |= {"n_carved": float(len(carved)), "n_filtered": float(len(filtered))}
     metrics.update({f"check_{k}": float(v) for k, v in judged.metrics.items()})
     if sil is not None:
         metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
@@ -351,7 +450,7 @@ def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -
         field_world_T=np.asarray(frame.field_world_T, dtype=np.float64),
         gradient_force_world_N=gradient_force(frame),
         fit=fit,
-        cloud_world=filtered.points_world.astype(np.float32),
+        cloud_world=None if filtered is None else filtered.points_world.astype(np.float32),
         tip_refined_world=None if tip is None else np.asarray(tip.tip_world, dtype=np.float64),
         centerline_refined_world=None if cl is None else cl.centerline_world,
         truth_tip_world=None if frame.truth is None else frame.truth.tip_world,

@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline.config import Config, FittingConfig
 from pipeline.filtering import phantom_fraction
-from pipeline.fitting import fit_circle, fit_links, menger_curvature
+from pipeline.fitting import fit_circle, menger_curvature
 from pipeline.io import atomic_write_text
 from pipeline.recording import open_recording
 from pipeline.types import Cloud
@@ -367,7 +367,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         for mode, dest in (("circle", ru), ("mean", ru_mean)):
             sw = sweep(filt, us_cfg.model_copy(update=dict(centre_fit=mode)), t0_ns=fr.t_ns)
             try:
-                fu = fit_links(sw.centres, fit_us, ch.rec.T_world_base)
+                fu = ch.chain.fit_sections(sw.centres, fit_us)
                 C = fu.centerline_world
                 s = _arc_position(C)
                 sel = (s >= 1.5e-3) & (s <= s[-1] - cat.magnet_length_m - 1.5e-3)

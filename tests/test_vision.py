@@ -1,0 +1,114 @@
+"""The vision chain, once (pipeline/vision.py): every caller goes through it, and its
+frame-to-frame warm start tracks as well as the full chain."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import Config
+from pipeline.recording import open_recording
+from pipeline.simulate.scenarios import simulate
+from pipeline.vision import VisionChain
+
+ROOT = Path(__file__).resolve().parents[1]
+# the stage functions a caller would compose if it did not go through the chain
+STAGE_CALLS = {
+    "segment",
+    "carve",
+    "filter_cloud",
+    "fit_links",
+    "refine_tip",
+    "refine_centreline",
+    "linkfit_from_centreline",
+    "with_tip",
+}
+CALLERS = [
+    "pipeline/run.py",
+    "pipeline/batch.py",
+    "pipeline/serve.py",
+    "pipeline/replay.py",
+    "pipeline/validate/vision.py",
+    "pipeline/validate/prbm.py",
+    "benchmarks/pipeline.py",
+]
+
+
+def _imported_names(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            names |= {a.asname or a.name for a in node.names}
+    return names
+
+
+@pytest.mark.parametrize("caller", CALLERS)
+def test_callers_do_not_compose_the_stages_themselves(caller):
+    names = _imported_names(ROOT / caller)
+    assert not names & STAGE_CALLS, f"{caller} imports {sorted(names & STAGE_CALLS)}"
+
+
+@pytest.mark.parametrize("caller", ["benchmarks/pipeline.py", "pipeline/validate/vision.py"])
+def test_the_benchmark_and_the_validation_call_the_chain(caller):
+    tree = ast.parse((ROOT / caller).read_text())
+    assert "VisionChain" in _imported_names(ROOT / caller)
+    calls = {
+        n.func.attr
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+    }
+    assert "from_recording" in calls and "trace" in calls
+
+
+@pytest.fixture(scope="module")
+def helix(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vision") / "helix"
+    simulate("helix", out, frames=14, every=1, seed=7, workers=1, progress=False)
+    return out
+
+
+def _errors_mm(chain: VisionChain, frames) -> tuple[np.ndarray, int]:
+    errs, warm = [], 0
+    for fr in frames:
+        v = chain.process(fr)
+        assert v.status == "ok", v.reason
+        warm += int(v.metrics.get("warm_start", 0))
+        errs.append(np.linalg.norm(v.fit.tip_world - v.truth_tip_world) * 1e3)
+    return np.array(errs), warm
+
+
+def test_warm_start_tracks_consecutive_frames_as_well_as_the_full_chain(helix):
+    rec = open_recording(helix)
+    frames = list(rec)
+    full, n_full = _errors_mm(VisionChain.from_recording(rec, Config()), frames)
+    cfg = Config()
+    cfg.tracking.warm_start = True
+    cfg.tracking.full_every = 8
+    warm, n_warm = _errors_mm(VisionChain.from_recording(rec, cfg), frames)
+    assert n_full == 0
+    # the first frame and every 8th run the full chain; the others start from the last shape
+    assert n_warm == len(frames) - 2
+    assert np.sqrt(np.mean(warm**2)) <= np.sqrt(np.mean(full**2)) + 0.002  # mm
+    assert warm.max() < 0.05
+
+
+def test_warm_start_falls_back_when_the_catheter_leaves_the_boxes(helix):
+    """The catheter reaching a box's edge (it moved out of the last silhouettes' boxes) runs
+    the full chain, whose tip equals the untracked chain's."""
+    from dataclasses import replace
+
+    rec = open_recording(helix)
+    cfg = Config()
+    cfg.tracking.warm_start = True
+    chain = VisionChain.from_recording(rec, cfg)
+    chain.process(rec.frame(0))
+    # the boxes of a catheter that was half as long: the next frame's reaches their edges
+    half = {c: (x0, y0, (x0 + x1) // 2, y1) for c, (x0, y0, x1, y1) in chain._track.boxes.items()}
+    chain._track = replace(chain._track, boxes=half)
+    v = chain.process(rec.frame(1))
+    ref = VisionChain.from_recording(rec, Config()).process(rec.frame(1))
+    assert "warm_start" not in v.metrics
+    np.testing.assert_array_equal(v.fit.tip_world, ref.fit.tip_world)
