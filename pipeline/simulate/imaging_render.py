@@ -480,7 +480,7 @@ def write_imaging_recording(
     Returns what was written: frames, seconds, the visible fractions (F, cameras) and the
     conditions' descriptions (also in recording.yaml's ``simulation.imaging``).
     """
-    from pipeline.recording.folder import RecordingWriter
+    from pipeline.recording.folder import RecordingWriter, write_mask_png
 
     t0 = time.perf_counter()
     r = ImagingRenderer(sequence, conditions, rig=rig, render_config=render_config, seed=seed)
@@ -525,8 +525,6 @@ def write_imaging_recording(
             f = int(scene.frame[i])
             writer.add_frame(f, int(scene.t_ns[i]), scene.field_cmd_world_T[i], images=images)
             for cam in r.cameras:
-                from pipeline.recording.folder import write_mask_png
-
                 write_mask_png(writer.mask_path(f, cam), masks[cam])
             writer.add_truth(
                 f,
