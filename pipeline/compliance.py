@@ -435,8 +435,8 @@ def _no_torque_reason(model: Prbm, theta0: np.ndarray, B: np.ndarray, T_world_ba
 def _check_identifiable(model, th, B, gravity_world, T_world_base, grad, auto_delay, min_frames):
     """Refuse data that cannot identify the stiffness, with the reason (module docstring).
 
-    Returns the prior's predicted angles on the frames with a finite field (for the delay
-    estimate) and the angles' noise per joint axis.
+    Returns the prior's predicted angles (F, n, 2; NaN in frames without a finite field), for
+    the delay estimate, and the angles' noise per joint axis.
     """
     finite_B = np.all(np.isfinite(B), axis=1)
     valid = np.all(np.isfinite(th), axis=(1, 2)) & finite_B
@@ -470,7 +470,9 @@ def _check_identifiable(model, th, B, gravity_world, T_world_base, grad, auto_de
                 "estimated: give it (delay=N frames, `cathtrack identify --delay N`) or record a "
                 "field that moves"
             )
-    return pred, noise
+    predicted = np.full(th.shape, np.nan)
+    predicted[finite_B] = pred
+    return predicted, noise
 
 
 def _check_cubic_excitation(th_ok: np.ndarray, noise: np.ndarray) -> None:
@@ -526,12 +528,8 @@ def identify(
         else np.asarray(gradient_forces_world_N, dtype=np.float64)
     )
     auto = delay == "auto"
-    if auto:
-        valid_B = np.all(np.isfinite(B), axis=1)
-        if not valid_B.all():
-            raise ValueError(
-                f"fields_world_T has non-finite values in frame {int(np.flatnonzero(~valid_B)[0])}"
-            )
+    # Frames without a finite field (a lab recording's gaps) take no part: the delay estimate
+    # correlates the others, and their pairs are left out of the fit.
     pred, noise = _check_identifiable(
         model, th, B, gravity_world, T_world_base, grad, auto, min_frames
     )

@@ -238,3 +238,19 @@ def test_the_same_field_in_every_frame_is_a_degenerate_excitation(method, cubic)
     else:
         est = _identify_strictly(prior, theta, fields, G, T_WB, delay=0, method=method)
         np.testing.assert_allclose(est.linear_Nm_per_rad, lin.linear_Nm_per_rad, rtol=1e-6)
+
+
+def test_frames_without_a_field_take_no_part():
+    """A recording with gaps in its field log (issue 14: such frames keep their vision): the
+    delay is still found and the stiffness is what the other frames give, exactly."""
+    lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
+    theta, fields = _synthetic(400, lin)
+    d = 7
+    rec_theta = np.concatenate([np.full((d, N, 2), np.nan), theta[:-d]])
+    gaps = fields.copy()
+    gaps[[30, 31, 32, 200, 333]] = np.nan
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    est = _identify_strictly(prior, rec_theta, gaps, G, T_WB, max_delay=40, bootstrap=0)
+    assert est.delay_frames == d
+    assert est.frames_used == 400 - d - 5  # the shift drops d pairs, the gaps five
+    np.testing.assert_allclose(est.linear_Nm_per_rad, lin.linear_Nm_per_rad, rtol=1e-9)
