@@ -52,7 +52,7 @@ as eq. 3.2 are therefore used here as stiffness ``K1`` (N·m/rad).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -78,36 +78,51 @@ class Stiffness:
     cubic_Nm_per_rad3: np.ndarray  # (n, 2)
 
 
+def _flat(a) -> np.ndarray:
+    """(n, 2) per joint and axis as the kernels' (2n,) contiguous float64."""
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1))
+
+
 # ----------------------------------------------------------------------------------------------
 # Compiled kernels (numba): one call evaluates the kinematics, the loads, the residual and its
-# Jacobian with no per-joint Python overhead.
+# Jacobian with no per-joint Python overhead. Their parameters come in two bundles (namedtuples
+# of arrays and scalars, which numba takes as arguments): the chain, fixed per model, and the
+# loads of one solve.
+
+
+class _Chain(NamedTuple):
+    """A model as the kernels take it: geometry, lumped weights, dipole, stiffness."""
+
+    lengths: np.ndarray  # (n,) link lengths, m
+    base_off: float  # base clamp to joint 0 along the base's z, m
+    load_link: np.ndarray  # (k,) int64: the link each lumped weight is on
+    load_off: np.ndarray  # (k,) its offset along that link, m
+    load_mass: np.ndarray  # (k,) its mass, kg
+    mag_link: int  # the link of the magnet centre (dipole and gradient force)
+    mag_off: float  # its offset along that link, m
+    mu: float  # dipole moment, A m^2
+    K1: np.ndarray  # (2n,) linear stiffness per joint and axis, N m/rad
+    K3: np.ndarray  # (2n,) cubic stiffness, N m/rad^3
+
+
+class _Loads(NamedTuple):
+    """What acts on the chain in one solve (world frame)."""
+
+    R0: np.ndarray  # (3, 3) base orientation (T_world_base)
+    p0: np.ndarray  # (3,) base position, m
+    g: np.ndarray  # (3,) gravity, m/s^2
+    B: np.ndarray  # (3,) field at the magnet, T
+    Fgrad: np.ndarray  # (3,) gradient force at the magnet centre, N
+    Ftip: np.ndarray  # (3,) force at the tip, N
+    Mtip: np.ndarray  # (3,) constant moment at the tip, N m
 
 
 @njit(cache=True)
-def _evaluate(
-    th,
-    lengths,
-    base_off,
-    R0,
-    p0,
-    ll,
-    lo,
-    lm,
-    g,
-    mag_link,
-    mag_off,
-    mu,
-    B,
-    Fgrad,
-    Ftip,
-    Mtip,
-    K1,
-    K3,
-    r,
-    A,
-    want_A,
-    out_jp,
-):
+def _evaluate(th, chain, loads, r, A, want_A, out_jp):
+    """Residual ``r`` (2n,), its Jacobian ``A`` (2n, 2n) if ``want_A``, the joints ``out_jp``
+    (n+1, 3) at ``th`` (2n,); returns the potential energy U (module docstring)."""
+    lengths, base_off, ll, lo, lm, mag_link, mag_off, mu, K1, K3 = chain
+    R0, p0, g, B, Fgrad, Ftip, Mtip = loads
     n = lengths.shape[0]
     m2 = 2 * n
     ax = np.empty((m2, 3))
@@ -269,29 +284,10 @@ def _cholesky_solve(A, b, shift, x):
 
 
 @njit(cache=True)
-def _newton(
-    th0,
-    lengths,
-    base_off,
-    R0,
-    p0,
-    ll,
-    lo,
-    lm,
-    g,
-    mag_link,
-    mag_off,
-    mu,
-    B,
-    Fgrad,
-    Ftip,
-    Mtip,
-    K1,
-    K3,
-    rtol,
-    max_iter,
-    out_jp,
-):
+def _newton(th0, chain, loads, rtol, max_iter, out_jp):
+    """Newton's method on the residual from ``th0``: ``(theta, iterations, converged, stable)``."""
+    K1 = chain.K1
+    Mtip = loads.Mtip
     m2 = th0.shape[0]
     th = th0.copy()
     r = np.empty(m2)
@@ -301,30 +297,7 @@ def _newton(
     r_new = np.empty(m2)
     A_dummy = np.empty((1, 1))
     th_new = np.empty(m2)
-    U = _evaluate(
-        th,
-        lengths,
-        base_off,
-        R0,
-        p0,
-        ll,
-        lo,
-        lm,
-        g,
-        mag_link,
-        mag_off,
-        mu,
-        B,
-        Fgrad,
-        Ftip,
-        Mtip,
-        K1,
-        K3,
-        r,
-        A,
-        True,
-        out_jp,
-    )
+    U = _evaluate(th, chain, loads, r, A, True, out_jp)
     kscale = 0.0
     for k in range(m2):
         kscale = max(kscale, abs(K1[k]))
@@ -356,30 +329,7 @@ def _newton(
         accepted = False
         for _ in range(30):
             th_new[:] = th + alpha * delta
-            U_new = _evaluate(
-                th_new,
-                lengths,
-                base_off,
-                R0,
-                p0,
-                ll,
-                lo,
-                lm,
-                g,
-                mag_link,
-                mag_off,
-                mu,
-                B,
-                Fgrad,
-                Ftip,
-                Mtip,
-                K1,
-                K3,
-                r_new,
-                A_dummy,
-                False,
-                out_jp,
-            )
+            U_new = _evaluate(th_new, chain, loads, r_new, A_dummy, False, out_jp)
             rr_new = 0.0
             for k in range(m2):
                 rr_new += r_new[k] * r_new[k]
@@ -390,30 +340,7 @@ def _newton(
                 break
             alpha *= 0.5
         th[:] = th_new
-        U = _evaluate(
-            th,
-            lengths,
-            base_off,
-            R0,
-            p0,
-            ll,
-            lo,
-            lm,
-            g,
-            mag_link,
-            mag_off,
-            mu,
-            B,
-            Fgrad,
-            Ftip,
-            Mtip,
-            K1,
-            K3,
-            r,
-            A,
-            True,
-            out_jp,
-        )
+        U = _evaluate(th, chain, loads, r, A, True, out_jp)
         step = 0.0
         for k in range(m2):
             step = max(step, abs(alpha * delta[k]))
@@ -435,19 +362,15 @@ def _newton(
 
 
 @njit(cache=True)
-def _sequence(
-    th0, lengths, base_off, R0, p0, ll, lo, lm, g, mag_link, mag_off, mu, Bs, Fgrads, Ftip, Mtip,
-    K1, K3, rtol, max_iter, out_theta, out_tip, out_ok,
-):  # fmt: skip
-    """Frames in order, each Newton solve warm-started from the previous frame's solution."""
-    n = lengths.shape[0]
+def _sequence(th0, chain, loads, Bs, Fgrads, rtol, max_iter, out_theta, out_tip, out_ok):
+    """Frames in order, each Newton solve warm-started from the previous frame's solution;
+    frame f has the field ``Bs[f]`` and gradient force ``Fgrads[f]``, the rest of ``loads``."""
+    n = chain.lengths.shape[0]
     jp = np.empty((n + 1, 3))
     th = th0.copy()
     for f in range(Bs.shape[0]):
-        th, _, conv, stable = _newton(
-            th, lengths, base_off, R0, p0, ll, lo, lm, g, mag_link, mag_off, mu, Bs[f], Fgrads[f],
-            Ftip, Mtip, K1, K3, rtol, max_iter, jp,
-        )  # fmt: skip
+        frame = _Loads(loads.R0, loads.p0, loads.g, Bs[f], Fgrads[f], loads.Ftip, loads.Mtip)
+        th, _, conv, stable = _newton(th, chain, frame, rtol, max_iter, jp)
         out_theta[f] = th
         out_tip[f] = jp[n]
         out_ok[f] = conv and stable
@@ -501,14 +424,19 @@ class Prbm:
         if not np.all(np.isfinite(K1)) or np.any(K1 <= 0):
             raise ValueError("linear joint stiffness must be positive and finite")
         self.stiffness = Stiffness(K1.copy(), K3.copy())
-        self._K1 = np.ascontiguousarray(K1.reshape(-1))
-        self._K3 = np.ascontiguousarray(K3.reshape(-1))
         self.dipole_Am2 = float(dipole_Am2)
-        self._ll = np.ascontiguousarray(load_link, dtype=np.int64)
-        self._lo = np.ascontiguousarray(load_offset_m, dtype=np.float64)
-        self._lm = np.ascontiguousarray(load_mass_kg, dtype=np.float64)
-        self._mag_link = int(magnet_link)
-        self._mag_off = float(magnet_offset_m)
+        self._chain = _Chain(
+            lengths=self.link_lengths_m,
+            base_off=self.base_offset_m,
+            load_link=np.ascontiguousarray(load_link, dtype=np.int64),
+            load_off=np.ascontiguousarray(load_offset_m, dtype=np.float64),
+            load_mass=np.ascontiguousarray(load_mass_kg, dtype=np.float64),
+            mag_link=int(magnet_link),
+            mag_off=float(magnet_offset_m),
+            mu=self.dipole_Am2,
+            K1=_flat(K1),
+            K3=_flat(K3),
+        )
         self.placement = placement
         self.segment_length_m = segment_length_m
         self._zero3 = np.zeros(3)
@@ -623,12 +551,13 @@ class Prbm:
     @property
     def lumped_loads(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The weights as point masses: ``(link index, offset along the link (m), mass (kg))``."""
-        return self._ll.copy(), self._lo.copy(), self._lm.copy()
+        c = self._chain
+        return c.load_link.copy(), c.load_off.copy(), c.load_mass.copy()
 
     @property
     def magnet_location(self) -> tuple[int, float]:
         """Where the dipole and the gradient force act: ``(link index, offset along it (m))``."""
-        return self._mag_link, self._mag_off
+        return self._chain.mag_link, self._chain.mag_off
 
     def with_stiffness(self, stiffness) -> Prbm:
         """The same chain with another stiffness (a :class:`Stiffness` or compatible object)."""
@@ -640,25 +569,32 @@ class Prbm:
             self.base_offset_m,
             stiff,
             self.dipole_Am2,
-            self._ll,
-            self._lo,
-            self._lm,
-            self._mag_link,
-            self._mag_off,
+            *self.lumped_loads,
+            *self.magnet_location,
             self.placement,
             self.segment_length_m,
         )
 
     # -- evaluation --------------------------------------------------------------------------
-    def _args(
+    def _kernel_chain(self, stiffness: Stiffness | None = None) -> _Chain:
+        """The kernels' chain, with ``stiffness`` (any object with the two (n, 2) arrays) in
+        place of the model's when given."""
+        if stiffness is None:
+            return self._chain
+        return self._chain._replace(
+            K1=_flat(stiffness.linear_Nm_per_rad), K3=_flat(stiffness.cubic_Nm_per_rad3)
+        )
+
+    def _loads(
         self,
         field_world_T,
         gravity_world,
         T_world_base,
-        gradient_force_world_N,
-        tip_force_world_N,
-        tip_moment_world_Nm,
-    ):
+        gradient_force_world_N=None,
+        tip_force_world_N=None,
+        tip_moment_world_Nm=None,
+    ) -> _Loads:
+        """The kernels' loads of one solve, checked (None: no such load)."""
         T = np.asarray(T_world_base, dtype=np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"T_world_base must be 4x4, got {T.shape}")
@@ -685,25 +621,7 @@ class Prbm:
                 raise ValueError(f"{name} is not finite: {v}")
         R0 = np.ascontiguousarray(T[:3, :3])
         p0 = np.ascontiguousarray(T[:3, 3])
-        return (
-            self.link_lengths_m,
-            self.base_offset_m,
-            R0,
-            p0,
-            self._ll,
-            self._lo,
-            self._lm,
-            g,
-            self._mag_link,
-            self._mag_off,
-            self.dipole_Am2,
-            B,
-            Fg,
-            Ft,
-            Mt,
-            self._K1,
-            self._K3,
-        )
+        return _Loads(R0=R0, p0=p0, g=g, B=B, Fgrad=Fg, Ftip=Ft, Mtip=Mt)
 
     def residual(
         self,
@@ -724,27 +642,18 @@ class Prbm:
             raise ValueError(
                 f"theta must hold {self.n_links} joints x 2 angles, got {th.size} values"
             )
-        args = list(
-            self._args(
-                field_world_T,
-                gravity_world,
-                T_world_base,
-                gradient_force_world_N,
-                tip_force_world_N,
-                tip_moment_world_Nm,
-            )
+        loads = self._loads(
+            field_world_T,
+            gravity_world,
+            T_world_base,
+            gradient_force_world_N,
+            tip_force_world_N,
+            tip_moment_world_Nm,
         )
-        if stiffness is not None:
-            args[-2] = np.ascontiguousarray(
-                np.asarray(stiffness.linear_Nm_per_rad, dtype=np.float64).reshape(-1)
-            )
-            args[-1] = np.ascontiguousarray(
-                np.asarray(stiffness.cubic_Nm_per_rad3, dtype=np.float64).reshape(-1)
-            )
         r = np.empty(2 * self.n_links)
         A = np.empty((2 * self.n_links, 2 * self.n_links))
         jp = np.empty((self.n_links + 1, 3))
-        U = _evaluate(th, *args, r, A, True, jp)
+        U = _evaluate(th, self._kernel_chain(stiffness), loads, r, A, True, jp)
         return r, A, U
 
     def joint_torque(
@@ -804,7 +713,7 @@ class Prbm:
 
         ``stiffness`` overrides the model's for this call (used by observers that estimate it).
         """
-        args = self._args(
+        loads = self._loads(
             field_world_T,
             gravity_world,
             T_world_base,
@@ -812,23 +721,14 @@ class Prbm:
             tip_force_world_N,
             tip_moment_world_Nm,
         )
-        if stiffness is not None:
-            args = (
-                *args[:-2],
-                np.ascontiguousarray(
-                    np.asarray(stiffness.linear_Nm_per_rad, dtype=np.float64).reshape(-1)
-                ),
-                np.ascontiguousarray(
-                    np.asarray(stiffness.cubic_Nm_per_rad3, dtype=np.float64).reshape(-1)
-                ),
-            )
         if warm_start is None:
             th0 = np.zeros(2 * self.n_links)
         else:
             th0 = np.ascontiguousarray(np.asarray(warm_start, dtype=np.float64).reshape(-1))
             if th0.shape[0] != 2 * self.n_links or not np.all(np.isfinite(th0)):
                 raise ValueError(f"warm_start must be {self.n_links}x2 finite angles")
-        th, it, conv, stable = _newton(th0, *args, rtol, max_iter, self._jp)
+        chain = self._kernel_chain(stiffness)
+        th, it, conv, stable = _newton(th0, chain, loads, rtol, max_iter, self._jp)
         return th.reshape(self.n_links, 2), int(it), bool(conv), bool(stable)
 
     def solve(
@@ -898,7 +798,7 @@ class Prbm:
             grads = np.ascontiguousarray(
                 np.asarray(gradient_forces_world_N, dtype=np.float64).reshape(F, 3)
             )
-        args = self._args(Bs[0], gravity_world, T_world_base, None, None, None)
+        loads = self._loads(Bs[0], gravity_world, T_world_base)  # the field per frame: Bs
         if warm_start is None:
             th0 = np.zeros(2 * self.n_links)
         else:
@@ -907,5 +807,5 @@ class Prbm:
         tips = np.empty((F, 3))
         ok = np.empty(F, dtype=np.bool_)
         # One compiled loop over the frames (no per-frame Python overhead).
-        _sequence(th0, *args[:11], Bs, grads, *args[13:], 1e-12, 50, thetas, tips, ok)
+        _sequence(th0, self._chain, loads, Bs, grads, 1e-12, 50, thetas, tips, ok)
         return thetas.reshape(F, self.n_links, 2), tips, ok
