@@ -331,17 +331,37 @@ def _break_timestamp(rec: Path, victim: int) -> str | None:
     return None
 
 
+@pytest.mark.parametrize("breaker", [_break_nan_field, _break_nan_gradient_force], ids=["nan-field", "nan-force"])  # fmt: skip
+def test_a_frame_without_a_finite_field_keeps_vision_and_drops_only_the_model(
+    recording, config_file, tmp_path, breaker
+):
+    """Issue 14: the field is optional. A NaN field (or gradient force) on one frame keeps
+    its vision tip; only the model-based estimators have no estimate there."""
+    rec = _copy(recording, tmp_path)
+    victim = _frame_numbers(rec)[2]
+    breaker(rec, victim)
+    out = tmp_path / "run"
+    res = _cli("run", str(rec), "--out", str(out), "-c", str(config_file), "-q")
+    assert res.exit_code == 0, (res.output, res.exception)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["dropped"] == [] and summary["processed"] == N_FRAMES
+    with open(out / "results.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["frame"]) == victim]
+    by = {r["estimator"]: r for r in rows}
+    assert by["vision"]["status"] == "ok" and by["vision"]["tip_x_m"] != ""
+    model = [r for name, r in by.items() if name != "vision"]
+    assert model and all(r["status"] == "dropped" for r in model)
+
+
 @pytest.mark.parametrize(
     ("breaker", "reason_words"),
     [
         (_break_missing_image, ["missing"]),
         (_break_corrupt_png, ["unreadable"]),
         (_break_empty_silhouette, ["empty silhouette"]),
-        (_break_nan_field, ["non-finite field"]),
-        (_break_nan_gradient_force, ["non-finite gradient force", "F_z"]),
         (_break_timestamp, ["timestamp", "does not increase"]),
     ],
-    ids=["missing-image", "corrupt-png", "empty-silhouette", "nan-field", "nan-force", "timestamp"],
+    ids=["missing-image", "corrupt-png", "empty-silhouette", "timestamp"],
 )
 def test_a_bad_frame_is_dropped_with_its_reason_and_the_run_goes_on(
     recording, config_file, tmp_path, breaker, reason_words
@@ -396,8 +416,9 @@ class _Damaged:
 
 
 def test_an_mcap_recording_drops_its_bad_frames_too(recording, config_file, tmp_path):
-    """The MCAP recording reader: a NaN gradient force and a wrong-size image drop their
-    frames with reasons naming frame (and camera); the run goes on."""
+    """The MCAP recording reader: a wrong-size image drops its frame with a reason naming
+    frame and camera; a NaN gradient force keeps the frame for vision (only the model-based
+    estimators skip it); the run goes on."""
     from dataclasses import replace
 
     from pipeline.recording import open_recording
@@ -420,11 +441,15 @@ def test_an_mcap_recording_drops_its_bad_frames_too(recording, config_file, tmp_
     assert res.exit_code == 0, (res.output, res.exception)
     summary = json.loads((out / "summary.json").read_text())
     dropped = {d["frame"]: d["reason"] for d in summary["dropped"]}
-    assert sorted(dropped) == [nan_force, small], dropped
-    assert f"frame {nan_force}" in dropped[nan_force] and "gradient force" in dropped[nan_force]
+    assert sorted(dropped) == [small], dropped
     assert f"frame {small}" in dropped[small] and "'side'" in dropped[small]
     assert "900x600" in dropped[small]
-    assert summary["processed"] == N_FRAMES - 2
+    assert summary["processed"] == N_FRAMES - 1
+    with open(out / "results.csv", newline="") as f:
+        at = {
+            r["estimator"]: r["status"] for r in csv.DictReader(f) if int(r["frame"]) == nan_force
+        }
+    assert at.pop("vision") == "ok" and set(at.values()) == {"dropped"}
     _assert_mcap_closed_and_readable(out / "run.mcap")
 
 
