@@ -1,8 +1,10 @@
 """Live replay of a 1936x1216 recording at 30 and 60 frames/s: latency and drops, and the chain
 per decoded frame.
 
-The sample recording's 18 pairs are decoded into memory first (a camera delivers raw buffers;
-PNG decoding is not part of the live path) and replayed in a loop at a fixed rate through
+A simulated helix of consecutive 1936x1216 pairs (``cathtrack simulate helix``, 10 Hz, cached
+in ``runs/bench_live_helix``; or ``--recording``) is decoded into memory first (a camera
+delivers raw buffers; PNG decoding is not part of the live path) and replayed in a loop at a
+fixed rate through
 :func:`pipeline.live.session.run_session` with its default queue of 2 pairs: the acquisition
 thread stamps each pair with the host clock when it is released, the main thread runs the
 vision chain (``pipeline.vision.VisionChain``) and publishes the tip on a real ZeroMQ PUB
@@ -11,8 +13,9 @@ are off (``--record`` turns the recording on: on 2 cores it competes with the ch
 
 ``chain_ms_full``: the chain (segmentation, carving, filtering, fitting, refinement) per decoded
 pair, median over the recording, one thread, measured in the same run. ``chain_ms_roi``: the
-same with a config that enables a region of interest (``--roi-config C.toml``); null when no
-such config is given, and today the chain has no ROI option (issue 15 item 5).
+same with frame-to-frame tracking (``[tracking] warm_start``: segmentation in the last
+silhouettes' boxes, refinement from the last shape, no carving or cloud fit), or with the config
+``--roi-config C.toml``. The sessions run the tracking chain, as ``cathtrack live`` does.
 
 Targets (issue 15): no drops at 30 fps; at 60 fps p99 latency <= 20 ms and drops <= 1 %.
 
@@ -63,15 +66,26 @@ def session_at(recording: Path, rate_hz: float, seconds: float, chain, setup, re
     return s
 
 
+def _helix(path: Path, frames: int = 60) -> Path:
+    """A short helix of consecutive frames (simulated once, then reused)."""
+    if not (path / "recording.yaml").is_file():
+        from pipeline.simulate.scenarios import simulate
+
+        simulate("helix", path, frames=frames, every=1, seed=1, workers=1, overwrite=True)
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--recording", type=Path, default=ROOT / "recordings" / "sample")
+    ap.add_argument("--recording", type=Path, default=None, help="default: a simulated helix")
     ap.add_argument("--seconds", type=float, default=4.0, help="replay length per rate")
     ap.add_argument("--repeats", type=int, default=2, help="passes over the recording (chain)")
     ap.add_argument("--roi-config", type=Path, default=None, help="a config enabling the ROI")
     ap.add_argument("--record", action="store_true", help="write session.mcap as well")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args()
+    if args.recording is None:
+        args.recording = _helix(ROOT / "runs" / "bench_live_helix")
 
     src = ReplaySource(args.recording, preload=True)
     frames = src.preloaded
@@ -81,16 +95,16 @@ def main() -> None:
     chain = VisionChain.from_recording(src.rec, config)
     chain.process(first_frame(src.rec), NullLogger())  # numba compiles or loads its kernels
     full_ms, full_cpu = chain_ms(chain, frames, args.repeats)
-    roi_ms = roi_cpu = None
-    if args.roi_config is not None:
-        roi_chain = VisionChain.from_recording(src.rec, Config.load(args.roi_config))
-        roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats)
+    roi_config = Config.load(args.roi_config) if args.roi_config is not None else Config()
+    if args.roi_config is None:
+        roi_config.tracking.warm_start = True
+    roi_chain = VisionChain.from_recording(src.rec, roi_config)
+    roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats)
+    chain = roi_chain  # the sessions run the live chain
     print(f"{args.recording.name}: {len(frames)} decoded {w}x{h} pairs")
-    print(f"chain per decoded pair: full {full_ms:.1f} ms (CPU {full_cpu:.1f})", end="")
     print(
-        ", ROI: no ROI option given (null)"
-        if roi_ms is None
-        else f", ROI {roi_ms:.1f} ms (CPU {roi_cpu:.1f})"
+        f"chain per decoded pair: full {full_ms:.1f} ms (CPU {full_cpu:.1f}), "
+        f"tracking {roi_ms:.1f} ms (CPU {roi_cpu:.1f}), ratio {full_ms / roi_ms:.2f}"
     )
     load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
     print(f"load average {load} on {os.cpu_count()} cores")

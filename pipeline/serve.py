@@ -36,7 +36,7 @@ from pipeline.logger import topics
 from pipeline.logger.mcap import McapLogger
 
 
-class _Listener:
+class Listener:
     """Counts subscriptions so that streaming starts when a client listens."""
 
     def __init__(self) -> None:
@@ -98,7 +98,8 @@ class Pacer:
         return True
 
 
-def _start_server(ctx, host: str, port: int, backlog: int, listener) -> foxglove.WebSocketServer:
+def start_server(ctx, host: str, port: int, backlog: int, listener) -> foxglove.WebSocketServer:
+    """The Foxglove WebSocket server of ``ctx`` on ``host:port`` (``serve`` and ``live``)."""
     return foxglove.start_server(
         name="cathtrack",
         host=host,
@@ -110,7 +111,7 @@ def _start_server(ctx, host: str, port: int, backlog: int, listener) -> foxglove
     )
 
 
-def _wait_for_client(listener: _Listener, wait_s: float | None, settle_s: float = 0.3) -> bool:
+def _wait_for_client(listener: Listener, wait_s: float | None, settle_s: float = 0.3) -> bool:
     """Wait for a first subscription, then until subscriptions have settled for ``settle_s``."""
     if wait_s is None:
         return True
@@ -149,7 +150,7 @@ class McapStreamer:
         self.speed = float(speed)
         Pacer(speed)  # validates speed
         self.context = foxglove.Context()
-        self.listener = _Listener()
+        self.listener = Listener()
         self._channels: dict[int, foxglove.Channel] = {}
         for cid, ch in self.summary.channels.items():
             sc = self.summary.schemas.get(ch.schema_id)
@@ -161,7 +162,7 @@ class McapStreamer:
             self._channels[cid] = foxglove.Channel(
                 ch.topic, schema=schema, message_encoding=ch.message_encoding, context=self.context
             )
-        self.server = _start_server(self.context, host, port, message_backlog_size, self.listener)
+        self.server = start_server(self.context, host, port, message_backlog_size, self.listener)
         self.port = self.server.port
         self.url = f"ws://{host}:{self.port}"
 
@@ -365,8 +366,8 @@ def _serve_recording(
 
     rec = open_recording(source)
     ctx = foxglove.Context()
-    listener = _Listener()
-    server = _start_server(ctx, host, port, 1024, listener)
+    listener = Listener()
+    server = start_server(ctx, host, port, 1024, listener)
     stats = ServeStats()
     try:
         echo(f"serving {source} live on ws://{host}:{server.port}")
@@ -405,4 +406,13 @@ def _serve_recording(
         server.stop()
 
 
-__all__ = ["McapStreamer", "PacedLogger", "Pacer", "ServeStats", "serve", "stream_recording_inputs"]
+__all__ = [
+    "Listener",
+    "McapStreamer",
+    "PacedLogger",
+    "Pacer",
+    "ServeStats",
+    "serve",
+    "start_server",
+    "stream_recording_inputs",
+]

@@ -173,14 +173,14 @@ class LiveView:
 
         from pipeline.config import LoggingConfig
         from pipeline.logger.mcap import McapLogger
-        from pipeline.serve import _Listener, _start_server
+        from pipeline.serve import Listener, start_server
 
         if image_every < 1:
             raise ValueError(f"view image_every must be >= 1, got {image_every}")
         self.context = foxglove.Context()
-        self.listener = _Listener()
+        self.listener = Listener()
         try:
-            self.server = _start_server(self.context, host, port, 256, self.listener)
+            self.server = start_server(self.context, host, port, 256, self.listener)
         except RuntimeError as e:  # FoxgloveError: the port is taken, the address not ours
             raise ValueError(f"Foxglove view on {host}:{port}: {e}") from None
         self.port = self.server.port
