@@ -66,6 +66,12 @@ class SegmentationConfig(_Section):
     k_weak: float = Field(
         2.5, gt=0, description="growth threshold (hysteresis), in units of the measured noise"
     )
+    k_pixel: float = Field(
+        4.0,
+        gt=0,
+        description="full-resolution threshold, in units of the (smoothed) pixel noise; the "
+        "edge itself is at half the local contrast",
+    )
     min_strong_dn: float = Field(
         5.0, ge=0, description="the seed threshold is never below this (DN; noise-free images)"
     )

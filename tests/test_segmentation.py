@@ -147,7 +147,12 @@ def test_small_holes_filled_as_the_scipy_reference():
     cv2.circle(img, (100, 152), 4, 200, -1)  # specular highlights: small holes (filled)
     cv2.rectangle(img, (160, 150), (166, 156), 200, -1)
     cfg = SegmentationConfig(
-        min_area_px=50, fill_holes_px=400, half_max_px=0, open_px=0, close_px=0
+        threshold_mode="fixed",
+        min_area_px=50,
+        fill_holes_px=400,
+        half_max_px=0,
+        open_px=0,
+        close_px=0,
     )
     sil = segment({"c": img}, {"c": np.full_like(img, 200)}, cfg)
     raw = img < 200 - cfg.threshold
@@ -233,3 +238,223 @@ def test_compiled_count_box_above_a_threshold_matches_opencv():
         assert _count_box_above(d, t) == (cv2.countNonZero(raw), cv2.boundingRect(raw))
     assert _count_box_above(d, 128) is None  # above 127: OpenCV's path
     assert _count_box_above(np.zeros((4, 12), np.uint8), 10) is None  # rows not whole words
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 13 item 2: noise-based thresholds, gain and offset, shadows, low contrast, a learnt
+# background that holds the catheter, and the region of interest (issue 15 item 5)
+
+
+def _textured_backdrop(shape=(480, 640), seed=0) -> np.ndarray:
+    """A backdrop with low-frequency blotches (+-14 DN around 170) and 1 DN grain (float)."""
+    rng = np.random.default_rng(seed)
+    H, W = shape
+    blot = cv2.resize(rng.normal(0, 1, (H // 40, W // 40)), (W, H), interpolation=cv2.INTER_CUBIC)
+    return 170.0 + 14.0 * blot / blot.std() + rng.normal(0, 1.0, shape)
+
+
+def _tube(shape, p0, p1, width_px) -> np.ndarray:
+    return cv2.line(np.zeros(shape, np.uint8), p0, p1, 1, width_px).astype(bool)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 4.0, 9.0])
+def test_noise_estimate_matches_the_known_sigma(sigma):
+    from pipeline.segmentation.stats import background_bands, frame_stats
+
+    rng = np.random.default_rng(int(sigma))
+    bg_f = _textured_backdrop((1216, 1936))
+    bg = np.clip(np.rint(bg_f), 0, 255).astype(np.uint8)
+    tube = _tube(bg.shape, (300, 600), (1500, 700), 28)
+    scene = np.where(tube, 60.0, bg)  # a dark catheter: an outlier to the median
+    img = np.clip(np.rint(scene + rng.normal(0, sigma, bg.shape)), 0, 255).astype(np.uint8)
+    st = frame_stats(img, background_bands(bg, 4, 8), 4, 8, True, 1.5, 40.0)
+    # rounding to 8 bit adds 1/12 DN^2 to the image (the background is rounded the same way,
+    # but its rounding is a fixed pattern the difference keeps: 1/12 again)
+    expect = math.sqrt(sigma**2 + 2 / 12)
+    # the MAD's relative standard error on ~37 k samples is ~0.6 %; 3 % leaves the 1/16 DN bins
+    assert st.sigma_dn == pytest.approx(expect, rel=0.03)
+    # white noise: block means of 4 x 4 pixels have a quarter of it
+    assert st.sigma_block_dn == pytest.approx(math.sqrt(sigma**2 / 16 + 2 / 12 / 16), rel=0.06)
+    assert st.gain == pytest.approx(1.0, abs=0.01)
+    # and segment() reports it per camera
+    sil = segment({"c": img}, {"c": bg}, SegmentationConfig())
+    assert sil.quality["c_noise_dn"] == pytest.approx(expect, rel=0.03)
+    assert iou(sil.masks["c"], tube) >= 0.97
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hysteresis_matches_the_scipy_reference(seed):
+    from scipy import ndimage
+
+    from pipeline.segmentation import hysteresis
+
+    rng = np.random.default_rng(seed)
+    d = cv2.GaussianBlur(rng.normal(0, 1, (300, 400)).astype(np.float32), (0, 0), 2.0) * 5
+    strong, weak = 2.0, 0.8
+    lab, _n = ndimage.label(d > weak, structure=np.ones((3, 3)))  # 8-connected
+    seeded = np.unique(lab[d > strong])
+    ref = np.isin(lab, seeded[seeded > 0])
+    got = hysteresis(d, strong, weak)
+    assert ref.sum() > 100 and (d > weak).sum() > ref.sum()  # growth and drops both happen
+    assert np.array_equal(got, ref)
+
+
+def test_gain_and_offset_are_recovered_and_followed():
+    from pipeline.segmentation.stats import background_bands, frame_stats
+
+    rng = np.random.default_rng(1)
+    bg_f = _textured_backdrop((600, 800))
+    bg = np.clip(np.rint(bg_f), 0, 255).astype(np.uint8)
+    tube = _tube(bg.shape, (100, 300), (700, 350), 28)
+    a, b = 1.25, -7.0  # auto-exposure after a lamp dimmed: +36 DN on the backdrop
+    scene = np.where(tube, 50.0, a * bg + b) + rng.normal(0, 2.0, bg.shape)
+    img = np.clip(np.rint(scene), 0, 255).astype(np.uint8)
+    st = frame_stats(img, background_bands(bg, 4, 8), 4, 8, True, 1.5, 40.0)
+    assert st.applied
+    assert st.gain == pytest.approx(a, abs=0.01)
+    assert st.offset_dn == pytest.approx(b, abs=1.5)
+    sil = segment({"c": img}, {"c": bg}, SegmentationConfig())
+    assert iou(sil.masks["c"], tube) >= 0.97
+    assert sil.quality["c_gain"] == pytest.approx(a, abs=0.01)
+    # without following the gain the backdrop itself differs by ~36 DN: a bad frame
+    with pytest.raises(ValueError, match="silhouette covers"):
+        segment({"c": img}, {"c": bg}, SegmentationConfig(fit_gain_offset=False))
+
+
+def _imaging(conditions, frames=12):
+    from pipeline.simulate.imaging_render import ImagingRenderer, imaging_sequence
+
+    seq = imaging_sequence(frames)
+    r = ImagingRenderer(seq, conditions)
+    from pipeline.segmentation import tube_prior
+
+    return r, tube_prior(r.rig, seq.scene.catheter, seq.scene.T_world_base)
+
+
+def test_the_catheters_shadow_is_not_the_catheter():
+    from pipeline.simulate import imaging as im
+
+    r, priors = _imaging([im.EmvaCamera(), im.Shadow()])
+    bgs = {c: r.background(c) for c in r.cameras}
+    for i in (2, 9):
+        images, truth, _ = r.frame(i)
+        sil = segment(images, bgs, SegmentationConfig(), priors=priors)
+        # the shadow is darker than the backdrop by 25 % (~44 DN, above any fixed threshold
+        # of the past) over an area like the catheter's own, beside it
+        plain = segment(images, bgs, SegmentationConfig(shadow_radius_tubes=0.0))
+        for cam in r.cameras:
+            t = truth[cam].astype(bool)
+            assert iou(sil.masks[cam], t) >= 0.97, (i, cam)
+            assert (sil.masks[cam] & ~t).sum() < 0.02 * t.sum(), (i, cam)
+        # without the cut the shadow beside the body is kept (the top lamp casts it across)
+        t = truth["top"].astype(bool)
+        assert iou(plain.masks["top"], t) < 0.9 < iou(sil.masks["top"], t)
+
+
+def test_low_contrast_tube_at_cnr_2_is_recovered():
+    from pipeline.simulate import imaging as im
+
+    r, priors = _imaging([im.EmvaCamera(gain_db=24), im.LowContrast(cnr=2.0, magnet_cnr=3.0)])
+    bgs = {c: r.background(c) for c in r.cameras}
+    for i in (3, 8):
+        images, truth, _ = r.frame(i)
+        sil = segment(images, bgs, SegmentationConfig(), priors=priors)
+        old = segment(images, bgs, SegmentationConfig(threshold_mode="fixed"), priors=priors)
+        for cam in r.cameras:
+            t = truth[cam].astype(bool)
+            # A translucent tube's contrast follows its chord, sqrt(1 - t^2) across it: the
+            # half-contrast edge is at t = 0.87, so even a noise-free mask has IoU ~0.87 with
+            # the outline; the noise (CNR 2 per pixel) roughens that edge by ~1 px.
+            assert iou(sil.masks[cam], t) >= 0.75, (i, cam)
+            # nothing more than 2 px outside the outline but the noise's bumps on the edge
+            # (the outline is ~1400 px long: 2 % of the area is ~0.35 px along all of it)
+            near = cv2.dilate(t.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+            assert (sil.masks[cam] & ~near).sum() < 0.02 * t.sum(), (i, cam)
+            assert 0.7 <= sil.quality[f"{cam}_length_fraction"] <= 1.1
+            assert sil.quality[f"{cam}_base_found"] == 1.0
+            assert 1.5 <= sil.quality[f"{cam}_cnr"] <= 4.0
+            assert iou(old.masks[cam], t) < 0.3  # the fixed 25 DN sees nothing of it
+
+
+def test_a_learnt_background_with_a_static_base_is_repaired():
+    from pipeline.simulate import imaging as im
+
+    r, priors = _imaging([im.EmvaCamera(), im.NoBackground()])
+    r_bg, _ = _imaging([im.EmvaCamera()])
+    frames = [r.frame(i) for i in range(12)]
+    stack = {c: [f[0][c] for f in frames] for c in r.cameras}
+    plain = BackgroundModel.learn([f[0] for f in frames], 12, SegmentationConfig())
+    model = BackgroundModel.learn([f[0] for f in frames], 12, SegmentationConfig(), priors)
+    for cam in r.cameras:
+        true_bg = r_bg.background(cam).astype(np.int16)
+        cover = np.sum([f[1][cam].astype(bool) for f in frames], axis=0)
+        median = np.median(np.stack(stack[cam]), axis=0)
+        held = cover > 6  # where the per-pixel median holds the catheter
+        assert held.sum() > 2000  # the base never moves: the problem is real
+        assert np.abs(median[held] - true_bg[held]).mean() > 50
+        # repaired: the catheter is gone from the learnt image (inpainted along the base)
+        err = np.abs(model.backgrounds[cam].astype(np.int16) - true_bg)
+        assert np.percentile(err[held], 95) < 8, cam
+        assert "inpainted" in model.notes[cam]
+        # tested against the frames it came from: every silhouette reaches the base
+        for images, truth, _ in frames[::3]:
+            sil = segment(images, model.backgrounds, SegmentationConfig(), priors=priors)
+            t = truth[cam].astype(bool)
+            assert iou(sil.masks[cam], t) >= 0.97, cam
+            assert sil.quality[f"{cam}_base_found"] == 1.0
+    # without the tube prior only the time-based repair runs: the base stays in the image
+    err = np.abs(plain.backgrounds["top"].astype(np.int16) - r_bg.background("top"))
+    cover = np.sum([f[1]["top"].astype(bool) for f in frames], axis=0)
+    assert np.percentile(err[cover == 12], 95) > 30
+
+
+def test_roi_masks_equal_the_full_frame_masks(scene):
+    from pipeline.segmentation import roi_around, tube_prior
+
+    r, fr = scene
+    bgs = {c: r.background(c) for c in r.cameras}
+    rng = np.random.default_rng(2)
+    noisy = {
+        c: np.clip(im.astype(np.float64) + rng.normal(0, 6, im.shape), 0, 255).astype(np.uint8)
+        for c, im in fr.images.items()
+    }
+    priors = tube_prior(r.rig, bigmag_catheter(), T_WB)
+    for images in (fr.images, noisy):
+        full = segment(images, bgs, SegmentationConfig(), priors=priors)
+        roi = {c: roi_around(full.masks[c], 40) for c in r.cameras}
+        part = segment(images, bgs, SegmentationConfig(), priors=priors, roi=roi)
+        for cam in r.cameras:
+            assert full.masks[cam].sum() > 5000
+            assert np.array_equal(part.masks[cam], full.masks[cam]), cam
+            assert part.quality[cam] == full.quality[cam]
+        # an ROI that cuts the catheter: nothing outside it, the inside still a silhouette
+        x0, y0, x1, y1 = roi["top"]
+        cut = {"top": (x0, y0, (x0 + x1) // 2, y1)}
+        half = segment({"top": images["top"]}, bgs, SegmentationConfig(), roi=cut)
+        m = half.masks["top"]
+        assert m.shape == full.masks["top"].shape
+        assert not m[:, (x0 + x1) // 2 :].any()
+        inside = full.masks["top"][:, : (x0 + x1) // 2]
+        assert iou(m[:, : (x0 + x1) // 2], inside) >= 0.95
+
+
+def test_tube_prior_projects_the_base_and_scales_the_tube():
+    from pipeline.segmentation import tube_prior
+
+    rig = Rig.load(RIG)
+    cat = bigmag_catheter()
+    pri = tube_prior(rig, cat, T_WB)
+    for name, cam in rig.cameras.items():
+        p = pri[name]
+        np.testing.assert_allclose(p.base_px, cam.project(T_WB[None, :3, 3])[0], atol=1e-9)
+        z = cam.to_camera(T_WB[None, :3, 3])[0, 2]
+        assert p.tube_width_px == pytest.approx(2 * cat.body_radius_m * cam.K[0, 0] / z, rel=1e-3)
+        assert 20 < p.tube_width_px < 40 and p.base_in_view()
+        # a rendered straight catheter along the insertion axis: its area is the prior's
+        r = Renderer(rig, cat, seed=1, cameras=[name])
+        s = np.linspace(0.0, cat.length_m, 300)
+        pts = T_WB[:3, 3] + s[:, None] * T_WB[:3, 2]
+        fr = r.render(pts, s_m=s, tangents_world=np.tile(T_WB[:3, 2], (300, 1)))
+        assert fr.masks[name].sum() == pytest.approx(p.area_px, rel=0.08)
+    with pytest.raises(ValueError, match="T_world_base"):
+        tube_prior(rig, cat, np.eye(3))

@@ -1,0 +1,466 @@
+"""One camera image to its silhouette (see the package docstring for the method)."""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+
+from pipeline.config import SegmentationConfig
+from pipeline.segmentation.kernels import _count_box, _label_areas
+from pipeline.segmentation.prior import TubePrior
+from pipeline.segmentation.stats import (
+    FrameStats,
+    background_bands,
+    frame_stats,
+    gaussian_noise_gain,
+    grey_u8,
+    hysteresis,
+    mono,
+)
+from pipeline.types import Silhouettes
+
+Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1 and y1 exclusive)
+SIGMA_FLOOR_DN = 0.29  # 1/sqrt(12): the 8-bit quantisation of a noise-free image
+
+
+def _kernel(px: int) -> np.ndarray | None:
+    return (
+        None if px <= 0 else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    )
+
+
+def check_fraction(camera: str, n_px: int, total_px: int, cfg: SegmentationConfig) -> None:
+    """A catheter is a thin body: a silhouette over a large share of the image is a bad frame.
+
+    An all-dark frame (lights off, lens cap) or a background that does not match the scene
+    differs from the background everywhere; its "silhouette" would carve the whole workspace.
+    """
+    frac = n_px / max(total_px, 1)
+    if frac > cfg.max_foreground_fraction:
+        raise ValueError(
+            f"camera {camera!r}: silhouette covers {100 * frac:.0f}% of the image (more than "
+            f"max_foreground_fraction = {100 * cfg.max_foreground_fraction:.0f}%): lights off, "
+            "lens cap, or a background that does not match the scene"
+        )
+
+
+def _absdiff_f32(img: np.ndarray, bg: np.ndarray, st: FrameStats) -> np.ndarray:
+    """|image - (a background + b)| (float32; the largest channel's for colour)."""
+    pred = bg.astype(np.float32)
+    if st.applied:
+        pred = pred * np.float32(st.gain) + np.float32(st.offset_dn)
+    d = cv2.absdiff(img.astype(np.float32), pred)
+    return d if d.ndim == 2 else d.max(axis=2)
+
+
+def _otsu(img: np.ndarray, mode: str) -> np.ndarray:
+    kind = cv2.THRESH_BINARY_INV if mode == "otsu_dark" else cv2.THRESH_BINARY
+    _, m = cv2.threshold(mono(img), 0, 255, kind | cv2.THRESH_OTSU)
+    return m
+
+
+def _half_max_radius(cfg: SegmentationConfig, prior: TubePrior | None) -> int:
+    """The radius of the contrast that an edge is half of (module docstring): a tube width
+    and a bit with a prior (so that a shadow beside the body, at half the body's contrast or
+    less, falls below it), else ``half_max_px``."""
+    if prior is None or cfg.half_max_px == 0:
+        return cfg.half_max_px
+    return max(cfg.half_max_px, math.ceil(cfg.shadow_radius_tubes * prior.tube_width_px))
+
+
+def segment_one(
+    image: np.ndarray,
+    background: np.ndarray | None,
+    config: SegmentationConfig,
+    camera: str = "?",
+    *,
+    prior: TubePrior | None = None,
+    roi: Box | None = None,
+) -> tuple[np.ndarray, dict[str, float]]:
+    """The silhouette (bool H x W) of one camera image and its quality figures (keys without
+    the camera: ``quality``, ``noise_dn``, ``cnr``, ``touches_border``, ``length_fraction``,
+    ``base_found``, ``gain``, ``offset_dn``; see :func:`segment`)."""
+    cfg = config
+    img = grey_u8(image, f"camera {camera!r}")
+    H, W = img.shape[:2]
+    if background is None:
+        if cfg.fallback == "error":
+            raise ValueError(f"camera {camera!r}: no background image and no learnt background")
+        raw = _otsu(img, cfg.fallback)
+        n, _box = _count_box(raw)
+        check_fraction(camera, n, H * W, cfg)
+        x0, y0, x1, y1 = 0, 0, W, H
+        if roi is not None:
+            x0, y0, x1, y1 = _clip_box(roi, W, H)
+        sub = raw[y0:y1, x0:x1]
+        mask = np.zeros((H, W), bool)
+        q = _empty_quality(float("nan"), None)
+        if cv2.countNonZero(sub):
+            k, q = _select(sub, None, (x0, y0), (W, H), cfg, prior, 0.0, None)
+            mask[y0:y1, x0:x1] = k > 0
+        return mask, q
+    f = cfg.coarse_factor if min(H, W) >= 4 * cfg.coarse_factor else 1
+    prep = _prepared(background, img.ndim, f, cfg.stats_band_step, camera)
+    bg = prep["bg"]
+    if bg.ndim == 2 and img.ndim == 3:
+        img = mono(img)
+    if bg.shape != img.shape:
+        raise ValueError(
+            f"camera {camera!r}: background is {bg.shape[1]}x{bg.shape[0]}, "
+            f"image is {img.shape[1]}x{img.shape[0]}"
+        )
+    g_img = mono(img)
+    st = frame_stats(
+        g_img,
+        prep["bands"],
+        f,
+        cfg.stats_band_step,
+        cfg.fit_gain_offset,
+        cfg.max_gain_change,
+        cfg.max_offset_dn,
+    )
+    f = st.factor
+    # a frame that differs from its background over half of it (lights off in part of it)
+    # has a MAD that is not noise: capped, so that it is found (and refused) below
+    sigma = min(max(st.sigma_dn, SIGMA_FLOOR_DN), cfg.max_noise_dn)
+    sigma_c = min(max(st.sigma_block_dn, SIGMA_FLOOR_DN / f), cfg.max_noise_dn)
+    if cfg.threshold_mode == "noise":
+        strong_c = max(cfg.k_strong * sigma_c, cfg.min_strong_dn)
+        weak_c = max(cfg.k_weak * sigma_c, cfg.min_weak_dn)
+    else:  # fixed (or otsu, below): one threshold, seeds and growth alike
+        strong_c = weak_c = float(cfg.threshold)
+
+    # ---- the coarse pass: f x f block means of the region (the image, or the ROI aligned to
+    # the blocks), their difference from the background's, hysteresis
+    Hc, Wc = H // f, W // f
+    cx0, cy0, cx1, cy1 = 0, 0, Wc, Hc
+    if roi is not None:
+        x0, y0, x1, y1 = _clip_box(roi, W, H)
+        cx0, cy0 = x0 // f, y0 // f
+        cx1, cy1 = min(-(-x1 // f), Wc), min(-(-y1 // f), Hc)
+    if cx1 <= cx0 or cy1 <= cy0:
+        return np.zeros((H, W), bool), _empty_quality(sigma, st)
+    sl = np.s_[cy0 * f : cy1 * f, cx0 * f : cx1 * f]
+    size = (cx1 - cx0, cy1 - cy0)
+    ic = cv2.resize(g_img[sl], size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    bc = prep["coarse"][cy0:cy1, cx0:cx1]
+    if st.applied:
+        bc = bc * np.float32(st.gain) + np.float32(st.offset_dn)
+    dc = cv2.absdiff(ic, bc)
+    if cfg.threshold_mode == "otsu":
+        t_otsu, _ = cv2.threshold(cv2.convertScaleAbs(dc), 0, 255, cv2.THRESH_OTSU)
+        strong_c = weak_c = max(float(cfg.threshold), float(t_otsu))
+    coarse = hysteresis(dc, strong_c, weak_c)
+    n_coarse = int(np.count_nonzero(coarse))
+    check_fraction(camera, n_coarse * f * f, H * W, cfg)
+    if n_coarse == 0:
+        return np.zeros((H, W), bool), _empty_quality(sigma, st)
+
+    # ---- the box: the coarse foreground's, grown by what the full-resolution steps reach
+    R = _half_max_radius(cfg, prior)
+    margin = cfg.roi_margin_px + max(cfg.open_px, cfg.close_px) + R
+    g = -(-margin // f)
+    c8 = coarse.astype(np.uint8)
+    bx, by, bw, bh = cv2.boundingRect(c8)
+    bx0, by0 = max(bx - g, 0), max(by - g, 0)
+    bx1, by1 = min(bx + bw + g, cx1 - cx0), min(by + bh + g, cy1 - cy0)
+    x0, y0 = (cx0 + bx0) * f, (cy0 + by0) * f
+    x1 = W if cx0 + bx1 == Wc else (cx0 + bx1) * f
+    y1 = H if cy0 + by1 == Hc else (cy0 + by1) * f
+    # full resolution looks only next to the coarse foreground: its blocks and their
+    # neighbours within two blocks (a block's edge is that far from the pixel edge at most)
+    near = cv2.dilate(c8[by0:by1, bx0:bx1], np.ones((5, 5), np.uint8))
+    allowed = cv2.resize(near, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
+
+    # ---- full resolution in the box: the difference, smoothed across the tube only as much
+    # as the measured contrast-to-noise needs (a sharp edge where it can be)
+    d = _absdiff_f32(img[y0:y1, x0:x1], bg[y0:y1, x0:x1], st)
+    seeds_c = dc[coarse & (dc > strong_c)]
+    contrast = float(np.median(seeds_c)) if seeds_c.size else float(strong_c)
+    s_edge = cfg.edge_snr * sigma / (2.0 * math.sqrt(math.pi) * max(contrast, 1e-3))
+    s_max = cfg.max_edge_sigma_px
+    if prior is not None:
+        s_max = min(s_max, prior.tube_width_px / 6.0)
+    s_edge = min(s_edge, s_max)
+    if s_edge >= 0.5:
+        k = 2 * math.ceil(3 * s_edge) + 1
+        ds = cv2.GaussianBlur(d, (k, k), s_edge, borderType=cv2.BORDER_REPLICATE)
+        sigma_s = sigma * min(1.0, gaussian_noise_gain(s_edge) * max(st.correlation, 1.0))
+    else:
+        s_edge, ds, sigma_s = 0.0, d, sigma
+    if cfg.threshold_mode == "noise":
+        weak = max(cfg.k_pixel * sigma_s, cfg.min_weak_dn)
+    else:
+        weak = weak_c
+    raw = cv2.compare(ds, float(weak), cv2.CMP_GT)
+    cv2.bitwise_and(raw, allowed * np.uint8(255), dst=raw)
+    if cfg.half_max_px > 0:
+        shadow = None
+        if R > cfg.half_max_px and prior is not None:
+            shadow = _shadow_cut(raw, ds, dc[by0:by1, bx0:bx1], f, R, prior.tube_width_px)
+        # Edge at half the local contrast: a blurred step crosses 50% at the true edge, a low
+        # threshold lies in the blur's tail (square window: OpenCV's separable max filter,
+        # 4x faster than a disc)
+        hk = 2 * cfg.half_max_px + 1
+        peak = cv2.dilate(ds, np.ones((hk, hk), np.uint8))
+        cv2.bitwise_and(raw, cv2.compare(cv2.multiply(ds, 2.0), peak, cv2.CMP_GE), dst=raw)
+        if shadow is not None:
+            cv2.bitwise_and(raw, cv2.bitwise_not(shadow), dst=raw)
+    mask = np.zeros((H, W), dtype=bool)
+    kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d)
+    mask[y0:y1, x0:x1] = kept > 0
+    if roi is not None:  # the block-aligned box can reach a few pixels past the ROI
+        rx0, ry0, rx1, ry1 = _clip_box(roi, W, H)
+        mask[:, :rx0], mask[:, rx1:], mask[:ry0], mask[ry1:] = False, False, False, False
+    check_fraction(camera, int(q.pop("_kept_px", 0)), H * W, cfg)
+    q.update(
+        {
+            "noise_dn": float(st.sigma_dn),
+            "gain": float(st.gain),
+            "offset_dn": float(st.offset_dn),
+            "edge_sigma_px": float(s_edge),
+        }
+    )
+    q["cnr"] = q.pop("_mean_contrast_dn", float("nan")) / sigma
+    return mask, q
+
+
+_PREPARED: dict[int, tuple[weakref.ref, dict]] = {}
+
+
+def _prepared(background: np.ndarray, img_ndim: int, f: int, step: int, camera: str) -> dict:
+    """A background as segmentation uses it (uint8, its grey, its sample bands, its block
+    means), made once per background array: backgrounds are read-only (a recording's, or a
+    BackgroundModel's), and these cost ~3 ms a 1936 x 1216 image."""
+    key = id(background)
+    hit = _PREPARED.get(key)
+    sub = (img_ndim, f, step)
+    if hit is not None and hit[0]() is background and sub in hit[1]:
+        return hit[1][sub]
+    bg = grey_u8(background, f"background of camera {camera!r}")
+    if bg.ndim == 3 and img_ndim == 2:
+        bg = mono(bg)
+    g = mono(bg)
+    Hc, Wc = g.shape[0] // f, g.shape[1] // f
+    out = {
+        "bg": bg,
+        "grey": g,
+        "bands": background_bands(g, f, step),
+        "coarse": cv2.resize(g[: Hc * f, : Wc * f], (Wc, Hc), interpolation=cv2.INTER_AREA).astype(
+            np.float32
+        ),
+    }
+    try:
+        ref = weakref.ref(background)
+    except TypeError:  # not weak-referenceable (a list): not cached
+        return out
+    if hit is None or hit[0]() is not background:
+        if len(_PREPARED) >= 16:
+            _PREPARED.pop(next(iter(_PREPARED)))
+        hit = (ref, {})
+        _PREPARED[key] = hit
+    hit[1][sub] = out
+    return out
+
+
+def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float) -> np.ndarray | None:
+    """What to cut off as a shadow (uint8 mask, or None): where the foreground is wider than
+    the tube (the largest inscribed disc above 0.65 tube widths across: the body and a shadow
+    beside it; also the magnet, and the body crossing itself), what has less than half the
+    contrast of the block means within R (a tube width and a bit). The shadow darkens the
+    backdrop by a ratio (~25 %, ~44 DN on 175), the dark catheter by ~130 DN: the shadow falls
+    below half of the body next to it; two stretches of catheter (body on body, body and
+    magnet) do not. Elsewhere (a tube alone) the contrast may vary along the body as the
+    backdrop behind a light catheter does: only the local half-contrast edge applies there."""
+    dist = cv2.distanceTransform(raw, cv2.DIST_L2, 3)
+    wide = cv2.compare(dist, 0.65 * tube_width_px, cv2.CMP_GT)
+    if not cv2.countNonZero(wide):
+        return None
+    zone = cv2.dilate(wide, np.ones((2 * R + 1, 2 * R + 1), np.uint8))
+    rc = -(-R // f)
+    pc = cv2.dilate(cv2.blur(dc_box, (3, 3)), np.ones((2 * rc + 1, 2 * rc + 1), np.uint8))
+    pc = cv2.resize(pc, (raw.shape[1], raw.shape[0]), interpolation=cv2.INTER_NEAREST)
+    faint = cv2.compare(cv2.multiply(ds, 2.0), pc, cv2.CMP_LT)
+    return cv2.bitwise_and(zone, faint)
+
+
+def _clip_box(roi: Box, W: int, H: int) -> Box:
+    x0, y0, x1, y1 = (round(v) for v in roi)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"roi {roi} is empty inside the {W}x{H} image")
+    return x0, y0, x1, y1
+
+
+def _empty_quality(sigma: float, st: FrameStats | None) -> dict[str, float]:
+    nan = float("nan")
+    return {
+        "quality": 0.0,
+        "noise_dn": float(sigma) if st is None else float(st.sigma_dn),
+        "cnr": 0.0,
+        "touches_border": 0.0,
+        "length_fraction": 0.0,
+        "base_found": nan,
+        "gain": nan if st is None else float(st.gain),
+        "offset_dn": nan if st is None else float(st.offset_dn),
+        "edge_sigma_px": 0.0,
+    }
+
+
+def _select(raw, ds, origin, image_wh, cfg, prior, thr, d):
+    """Morphology, components, holes on ``raw`` (uint8 box at ``origin``): the kept mask
+    (uint8) and the quality figures (``_kept_px``, ``_mean_contrast_dn`` for the caller)."""
+    x0, y0 = origin
+    W, H = image_wh
+    q = _empty_quality(float("nan"), None)
+    n_fg = int(cv2.countNonZero(raw))
+    k_open, k_close = _kernel(cfg.open_px), _kernel(cfg.close_px)
+    if k_open is not None:
+        raw = cv2.morphologyEx(raw, cv2.MORPH_OPEN, k_open)
+    if k_close is not None:
+        raw = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, k_close)
+    # BBDT (block-based decision tree) labels 8-connected components in about half the time
+    # of OpenCV's default; the components are the same. Their areas are counted from the
+    # labels (compiled): OpenCV's statistics cost five times the labelling itself
+    n, labels = cv2.connectedComponentsWithAlgorithm(raw, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    empty = np.zeros_like(raw)
+    if n <= 1:
+        return empty, q
+    areas = _label_areas(labels, n)
+    order = [int(k) for k in np.argsort(areas[1:])[::-1] + 1 if areas[k] >= cfg.min_area_px]
+    if not order:
+        return empty, q
+    main, base_found = order[0], float("nan")
+    if prior is not None and prior.base_in_view():
+        # the catheter starts at its base: the largest component that reaches it is the body
+        r = prior.base_radius_px
+        bx, by = prior.base_px[0] - x0, prior.base_px[1] - y0
+        wx0, wy0 = max(int(bx - r), 0), max(int(by - r), 0)
+        wx1, wy1 = min(int(bx + r) + 1, raw.shape[1]), min(int(by + r) + 1, raw.shape[0])
+        near = set()
+        if wx1 > wx0 and wy1 > wy0:
+            yy, xx = np.mgrid[wy0:wy1, wx0:wx1]
+            disc = (xx - bx) ** 2 + (yy - by) ** 2 <= r * r
+            near = set(np.unique(labels[wy0:wy1, wx0:wx1][disc]).tolist()) - {0}
+        at_base = [k for k in order if k in near]
+        base_found = 1.0 if at_base else 0.0
+        if at_base:
+            main = at_base[0]
+    means = None
+    if ds is not None and len(order) > 1:
+        sums = np.bincount(labels.ravel(), weights=ds.ravel(), minlength=n)
+        means = sums / np.maximum(areas, 1)
+    keep = [main]
+    for k in order:
+        if len(keep) >= cfg.max_components:
+            break
+        if k == main or areas[k] < cfg.min_fraction_of_largest * areas[main]:
+            continue
+        # a shadow cut off from the body (or clutter) is fainter than the body by a ratio
+        if means is not None and means[k] < cfg.min_contrast_of_main * means[main]:
+            continue
+        keep.append(k)
+    lut = np.zeros(n, np.uint8)
+    lut[keep] = 255
+    sub8 = lut[labels]
+    if cfg.fill_holes_px > 0:
+        _fill_holes(sub8, cfg.fill_holes_px)
+    kept = int(cv2.countNonZero(sub8))
+    q["_kept_px"] = kept
+    share = min(1.0, kept / max(n_fg, 1))
+    if d is not None and kept:
+        mean_c = float(cv2.mean(d, mask=sub8)[0])
+        q["_mean_contrast_dn"] = mean_c
+        contrast = float(np.clip((mean_c - thr) / max(thr, 1.0), 0.0, 1.0))
+    else:
+        contrast = 1.0
+    q["quality"] = float(share * contrast)
+    bx, by, bw, bh = cv2.boundingRect(sub8)
+    touches = (x0 + bx == 0 or y0 + by == 0 or x0 + bx + bw == W or y0 + by + bh == H) and kept > 0
+    q["touches_border"] = 1.0 if touches else 0.0
+    q["base_found"] = base_found
+    if prior is not None and prior.area_px > 0:
+        q["length_fraction"] = kept / prior.area_px
+    else:
+        q["length_fraction"] = float("nan")
+    return sub8, q
+
+
+def _fill_holes(sub8: np.ndarray, max_px: int) -> None:
+    """Fill holes up to ``max_px`` in place: a specular highlight on the body can match the
+    background (a catheter's silhouette has none, except a loop of a curled body, which is
+    large). Holes are the background regions that do not reach the box's border: a flood fill
+    from a one-pixel frame around the box removes every region that does."""
+    inv = cv2.copyMakeBorder(cv2.bitwise_not(sub8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=255)
+    cv2.floodFill(inv, None, (0, 0), 0, flags=4)
+    holes = inv[1:-1, 1:-1]
+    if cv2.countNonZero(holes):
+        hx, hy, hw, hh = cv2.boundingRect(holes)
+        hbox = holes[hy : hy + hh, hx : hx + hw]
+        nh, hl = cv2.connectedComponents(hbox, connectivity=4)
+        small = np.flatnonzero(_label_areas(hl, nh)[1:] <= max_px) + 1
+        if small.size:
+            lut = np.zeros(nh, dtype=np.uint8)
+            lut[small] = 255
+            box = sub8[hy : hy + hh, hx : hx + hw]
+            cv2.bitwise_or(box, lut[hl], dst=box)
+
+
+def segment(
+    images: Mapping[str, np.ndarray],
+    backgrounds: Mapping[str, np.ndarray | None],
+    config: SegmentationConfig | None = None,
+    *,
+    priors: Mapping[str, TubePrior] | None = None,
+    roi: Mapping[str, Box | None] | None = None,
+) -> Silhouettes:
+    """Silhouettes of every camera's image. Raises ValueError naming the camera on bad input.
+
+    ``priors`` (camera -> :class:`TubePrior`, from :func:`tube_prior`): the base and tube width
+    in each view; by default those that ``backgrounds`` carries (``BackgroundModel.for_frame``
+    of a model built from a recording). ``roi`` (camera -> (x0, y0, x1, y1) px or None): segment only in that box
+    (the mask is full-size, False outside). ``quality`` holds, per camera ``cam``: ``cam`` (the
+    figure in [0, 1]), ``cam_noise_dn``, ``cam_cnr``, ``cam_touches_border`` (0/1),
+    ``cam_length_fraction``, ``cam_base_found`` (0/1, NaN without a prior or with the base out
+    of view), ``cam_gain``, ``cam_offset_dn``, ``cam_edge_sigma_px``.
+
+    Example::
+
+        sil = segment({"top": img_top, "side": img_side}, {"top": bg_top, "side": bg_side})
+        sil.masks["top"]  # bool H x W; sil.quality["top"] in [0, 1]
+    """
+    cfg = config or SegmentationConfig()
+    if not images:
+        raise ValueError("segment: no images")
+    if priors is None:  # BackgroundModel.for_frame's backgrounds carry the recording's priors
+        priors = getattr(backgrounds, "priors", None) or None
+    masks, quality = {}, {}
+    for cam, img in images.items():
+        prior = None if priors is None else priors.get(cam)
+        box = None if roi is None else roi.get(cam)
+        masks[cam], q = segment_one(img, backgrounds.get(cam), cfg, cam, prior=prior, roi=box)
+        quality[cam] = q.pop("quality")
+        quality.update({f"{cam}_{k}": float(v) for k, v in q.items()})
+    return Silhouettes(masks=masks, quality=quality)
+
+
+def roi_around(mask: np.ndarray, margin_px: int) -> Box | None:
+    """The box (x0, y0, x1, y1) of a silhouette grown by ``margin_px`` and clipped to the
+    image, for the next frame's ``roi``; None for an empty mask (search the full frame)."""
+    m = np.asarray(mask)
+    if m.dtype != np.uint8:
+        m = m.astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(m)
+    if w == 0 or h == 0:
+        return None
+    H, W = m.shape[:2]
+    return (
+        max(x - margin_px, 0),
+        max(y - margin_px, 0),
+        min(x + w + margin_px, W),
+        min(y + h + margin_px, H),
+    )

@@ -1,0 +1,192 @@
+"""What each image says about itself before it is segmented: its grey levels as uint8, the
+gain and offset that map the background onto it, its noise, and hysteresis thresholding.
+
+Per-frame gain and offset (flicker, auto-exposure): ``image ~ a * background + b``, fitted
+robustly (least squares on the pixels within 3 sigma of the fit, sigma from the MAD, four
+rounds) on block means of the background-difference's sample bands, where the catheter (a few
+per cent of the image) is an outlier. A gain outside [1 / max_gain_change, max_gain_change]
+or an offset beyond ``max_offset_dn`` is not a lamp's flicker but a different scene (lights
+off, lens cap): the fit is then not applied, so that such a frame still differs from its
+background everywhere and is refused (pipeline/segmentation/core.py).
+
+Noise: the per-pixel sigma (DN) is 1.4826 times the median absolute deviation of the residual
+``image - (a background + b)`` over the sample bands (the catheter's pixels are outliers to a
+median); the block-mean sigma is measured alike on the bands' f x f block means, so that
+correlated noise (JPEG blocks, debayering) is measured, not assumed white.
+
+The sample bands: every ``stats_band_step``-th row of f x f blocks, across the full image
+(~1/8 of its rows at the defaults: ~0.6 ms a 1936 x 1216 image). They do not depend on the
+region of interest, so a frame segmented in an ROI sees exactly the thresholds that the full
+frame would.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): a Gaussian's sigma from its MAD
+QUANT = 8.0  # residuals are histogrammed in 1/8 DN bins for their median and MAD
+TRUNC_3SIGMA = 0.9865784  # std of a unit Gaussian truncated at +-3, over 1
+
+
+def grey_u8(image: np.ndarray, what: str) -> np.ndarray:
+    """The image as uint8 (16-bit scaled by 1/257), H x W or H x W x 3."""
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{what}: expected an H x W (x 1/3/4) image, got shape {a.shape}")
+    if a.dtype == np.uint16:
+        a = (a // 257).astype(np.uint8)
+    elif a.dtype != np.uint8:
+        if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+            raise ValueError(f"{what}: image of dtype {a.dtype} is not a finite numeric image")
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    if a.ndim == 3 and a.shape[2] == 4:
+        a = a[:, :, :3]
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    return np.ascontiguousarray(a)
+
+
+def mono(a: np.ndarray) -> np.ndarray:
+    """One grey channel (OpenCV's BGR weights) of a uint8 image."""
+    return a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+
+
+def robust_location_sigma(x: np.ndarray) -> tuple[float, float]:
+    """(median, sigma) of a sample with outliers (the catheter, a shadow).
+
+    The median from a histogram in 1/8 DN bins (one pass instead of a sort). Sigma: the MAD
+    is a poor estimator for integer-valued residuals (image minus background, both 8-bit: at
+    1 DN of noise the MAD jumps between 0 and 1), so it only starts a trimmed standard
+    deviation: three rounds of the RMS of the residuals within 3 sigma of the median,
+    divided by 0.98657 (a Gaussian truncated at +-3 sigma keeps 98.657 % of its standard
+    deviation). Quantisation then counts as the noise it is (1/12 DN^2 per rounding).
+    """
+    xf = np.asarray(x, np.float32).ravel()
+    if xf.size == 0:
+        return 0.0, 0.0
+    q = np.rint(xf * QUANT).astype(np.int32)
+    lo = int(q.min())
+    h = np.bincount(q - lo)
+    half = (q.size + 1) // 2
+    med = (lo + int(np.searchsorted(np.cumsum(h), half))) / QUANT
+    dev = np.bincount(np.abs(q - round(med * QUANT)))
+    mad = int(np.searchsorted(np.cumsum(dev), half)) / QUANT
+    s = max(MAD_TO_SIGMA * mad, 0.5)
+    r = xf - np.float32(med)
+    r2 = r * r
+    for _ in range(3):
+        keep = r2 <= np.float32(9.0 * s * s)
+        n = int(np.count_nonzero(keep))
+        if n < 8:
+            break
+        s_new = math.sqrt(float(r2[keep].sum(dtype=np.float64)) / n) / TRUNC_3SIGMA
+        if s_new <= 0:
+            return med, 0.0
+        s = s_new
+    return med, s
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """Gain ``a`` and offset ``b`` (DN) of ``image ~ a background + b``, whether they are
+    applied, and the noise (DN) per pixel and per f x f block mean."""
+
+    gain: float
+    offset_dn: float
+    applied: bool
+    sigma_dn: float
+    sigma_block_dn: float
+    factor: int
+
+    @property
+    def correlation(self) -> float:
+        """Block-mean noise over white noise's (1: white; > 1: correlated, e.g. JPEG)."""
+        return self.sigma_block_dn * self.factor / max(self.sigma_dn, 1e-6)
+
+
+def _bands(a: np.ndarray, f: int, step: int) -> np.ndarray:
+    Hc, Wc = a.shape[0] // f, a.shape[1] // f
+    rows = [a[r * f : (r + 1) * f, : Wc * f] for r in range(0, Hc, step)]
+    return np.concatenate(rows, axis=0)
+
+
+def frame_stats(
+    img: np.ndarray,
+    bg_bands: tuple[np.ndarray, np.ndarray],
+    factor: int,
+    step: int,
+    fit_gain: bool,
+    max_gain_change: float,
+    max_offset_dn: float,
+) -> FrameStats:
+    """Gain, offset and noise of a grey uint8 image against its background, given as the
+    background's sample bands (:func:`background_bands`: pixels and block means)."""
+    f = int(factor)
+    bb, cb = bg_bands
+    bi = _bands(img, f, step).astype(np.float32)
+    ci = cv2.resize(bi, (cb.shape[1], cb.shape[0]), interpolation=cv2.INTER_AREA)
+    a, b = 1.0, 0.0
+    if fit_gain:
+        a, b = _robust_gain(ci.ravel(), cb.ravel())
+        if not (1 / max_gain_change <= a <= max_gain_change and abs(b) <= max_offset_dn):
+            a, b, fit_gain = 1.0, 0.0, False
+    _, s_block = robust_location_sigma(ci - (a * cb + b))
+    # per pixel: every other row and fourth column of the bands (~37 k pixels) suffice
+    _, s_px = robust_location_sigma(bi[::2, ::4] - (a * bb[::2, ::4] + b))
+    return FrameStats(a, b, fit_gain, s_px, s_block, f)
+
+
+def background_bands(bg: np.ndarray, factor: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sample bands of a grey background (float32 pixels, block means), made once."""
+    bb = _bands(bg, factor, step).astype(np.float32)
+    size = (bb.shape[1] // factor, bb.shape[0] // factor)
+    return bb, cv2.resize(bb, size, interpolation=cv2.INTER_AREA)
+
+
+def _robust_gain(y: np.ndarray, x: np.ndarray) -> tuple[float, float]:
+    """``y ~ a x + b`` on the inliers (within 3 sigma + 1/2 DN of the last fit), four rounds
+    from a = 1, b = 0. A backdrop with no spread in x (a flat test image) fits b alone."""
+    a, b = 1.0, 0.0
+    for _ in range(4):
+        r = y - (a * x + b)
+        med, s = robust_location_sigma(r)
+        inl = np.abs(r - med) <= 3.0 * s + 0.5
+        if inl.sum() < 16:
+            break
+        xi, yi = x[inl], y[inl]
+        sx = float(xi.std())
+        if sx < 2.0:
+            a, b = 1.0, float(np.mean(yi - xi))
+            continue
+        mx, my = float(xi.mean()), float(yi.mean())
+        a = float(np.mean((xi - mx) * (yi - my)) / (sx * sx))
+        b = my - a * mx
+    return a, b
+
+
+def hysteresis(d: np.ndarray, strong: float, weak: float) -> np.ndarray:
+    """Pixels above ``weak`` 8-connected to a pixel above ``strong`` (bool), as
+    skimage.filters.apply_hysteresis_threshold with 8-connectivity (reference in the tests)."""
+    low = (d > weak).astype(np.uint8)
+    n, labels = cv2.connectedComponentsWithAlgorithm(low, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    if n <= 1:
+        return np.zeros(d.shape, bool)
+    seeded = np.zeros(n, bool)
+    seeded[labels[d > strong]] = True
+    seeded[0] = False
+    return seeded[labels]
+
+
+def gaussian_noise_gain(sigma_px: float) -> float:
+    """Standard deviation of white unit noise after OpenCV's Gaussian blur of ``sigma_px``
+    (its separable kernel: sqrt(sum k^2) per axis, squared for two axes)."""
+    if sigma_px <= 0:
+        return 1.0
+    ksize = 2 * math.ceil(3 * sigma_px) + 1
+    k = cv2.getGaussianKernel(ksize, sigma_px, cv2.CV_64F).ravel()
+    return float(np.sum(k * k))
