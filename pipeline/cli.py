@@ -1093,6 +1093,10 @@ def live_cmd(
         record_compression=record_compression,
     )
     cfg = Config.load(config)
+    if "warm_start" not in cfg.tracking.model_fields_set:
+        # live tracks frame to frame unless the config says otherwise (issue 15: the
+        # chain refined from the last shape in the last silhouettes' boxes)
+        cfg.tracking.warm_start = True
     warmup = None
     if source == "replay":
         if recording is None:
