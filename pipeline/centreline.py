@@ -220,7 +220,8 @@ def refine_centreline(
     face in the silhouettes, where the silhouette ends there (a body that continues into a
     sheath keeps the start's). ``max_shift_m``, ``max_rms_px``: a refinement that moved the
     body further than this (RMS) from its start, or whose midlines still misfit a camera by
-    more, is refused.
+    more, is refused; both gates are for a clean mask's outline noise (0.3 px) and grow in
+    proportion to the noise measured in this frame (``edge_noise_px``).
 
     Raises ``ValueError`` when fewer than two cameras measure at least ``min_coverage`` of
     the body's samples, or a refinement is refused.
@@ -364,18 +365,31 @@ def refine_centreline(
         tail = C[s > s_body + 1e-12]
     out = np.vstack([P, tail])
     shift = float(np.sqrt(np.mean(_distance_to_polyline(P, P0) ** 2)))
-    worst = max(stats, key=lambda k: stats[k][0] if np.isfinite(stats[k][0]) else -1.0)
+    # the gates follow the outline's noise in this frame: a clean mask's crack points scatter
+    # ~0.25-0.3 px about the band's edges (_CLEAN_EDGE_NOISE_PX), a noisy segmentation's more,
+    # and its midlines and its start (the carved cloud) wander in proportion
+    scale = {
+        k: max(1.0, v[2] / _CLEAN_EDGE_NOISE_PX) if np.isfinite(v[2]) else 1.0
+        for k, v in stats.items()
+    }
+    shift_gate = max_shift_m * max(scale.values())
+    worst = max(
+        stats,
+        key=lambda k: stats[k][0] / (max_rms_px * scale[k]) if np.isfinite(stats[k][0]) else -1.0,
+    )
     # a start within the carved cloud's ~0.3 mm moves by that much; a body that went further,
     # or whose midlines still misfit by a pixel, followed some other outline
-    if shift > max_shift_m:
+    if shift > shift_gate:
         raise ValueError(
             f"refine_centreline: the body moved {1e3 * shift:.2f} mm RMS from its start "
-            f"(> {1e3 * max_shift_m:g} mm): the silhouettes' band is not the fitted body's"
+            f"(> {1e3 * shift_gate:.2g} mm): the silhouettes' band is not the fitted body's"
         )
-    if stats[worst][0] > max_rms_px:
+    gate = max_rms_px * scale[worst]
+    if stats[worst][0] > gate:
         raise ValueError(
             f"refine_centreline: camera {worst!r}: the midlines misfit by "
-            f"{stats[worst][0]:.2f} px RMS (> {max_rms_px:g} px)"
+            f"{stats[worst][0]:.2f} px RMS (> {gate:.2g} px at outline noise "
+            f"{stats[worst][2]:.2f} px)"
         )
     return CentrelineRefinement(
         centerline_world=out,
@@ -385,6 +399,11 @@ def refine_centreline(
         shift_rms_m=shift,
         iterations=it,
     )
+
+
+# the scatter of a clean mask's crack points about the band's edges (0.25-0.3 px measured):
+# the outline noise at which the gates are max_rms_px and max_shift_m
+_CLEAN_EDGE_NOISE_PX = 0.3
 
 
 def _distance_to_polyline(X: np.ndarray, C: np.ndarray) -> np.ndarray:

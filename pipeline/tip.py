@@ -23,8 +23,20 @@ this module fits the magnet directly to them:
   comes from the rim pixels' Jacobian (forward differences of ``Camera.project``). The points
   are re-selected every iteration with a gate (40, 15, 5, 3 px) narrowed once the pose has
   settled, which captures starts ~3 mm off and then drops the body's outline.
+* At the last gate each camera's points are weighted by the inverse of their own residual
+  variance times the residuals' correlation time along the outline (iteratively reweighted,
+  twice): a camera whose outline disagrees with the other's pulls the shape less.
 * The fit is refused (``ValueError``) when a silhouette does not show the magnet or the
-  fitted outline misfits it by more than 0.6 px RMS (a pose stuck on the wrong outline).
+  fitted outline misfits it by more than 0.6 px RMS (a pose stuck on the wrong outline) or
+  1.5 times the outline's noise measured in that frame, whichever is larger (the residuals'
+  scatter about their running mean along the outline, ``noise_px``; 0.2-0.28 px for a clean
+  mask, so its gate is the 0.6 px of before). The misfit judged is the shape's: the part of the residuals that a rigid
+  shift of one view explains is the views' disagreement (a calibration error, reported in
+  ``disagreement_px``), not a reason to refuse below ``max_disagreement_px``.
+* ``cov_world_m2``: the tip's covariance (3 x 3, m^2) from the last Gauss-Newton system, its
+  points weighted as above (so ``n`` correlated points count as ``n / tau`` independent ones,
+  :mod:`pipeline.uncertainty`), plus the rig's calibration uncertainty where the rig file gives
+  it (``Camera.sigma_*``), propagated through the fit.
 
 The starting pose is the link fit's tip and last link direction. Measured (helix scenario,
 40 frames spread over its 1640, segmented masks): tip error RMS 0.73 mm (max 2.36) for the link
@@ -43,6 +55,12 @@ from scipy.spatial import cKDTree
 
 from calibration import Camera
 from pipeline.types import Catheter, LinkFit
+from pipeline.uncertainty import (
+    calibration_covariance,
+    correlation_time,
+    local_scatter,
+    pixel_calibration_jacobian,
+)
 
 _N_RIM = 48  # rim samples per cap: chord sagitta r (1 - cos(pi/48)) = 6.4 um for r = 3 mm
 # radius of the polygon whose mean distance to the circle is zero (inscribed polygons
@@ -58,6 +76,10 @@ class TipRefinement:
     tip); ``rms_px`` per camera: RMS signed distance of the used outline points to the fitted
     outline; ``n_points`` per camera; ``shift_m``: distance from the fit's tip;
     ``converged``: the last Gauss-Newton step was below 2 um (0.03 px) after the last gate.
+    ``cov_world_m2`` (3, 3) m^2: the tip's covariance (module docstring). Per camera:
+    ``noise_px`` the outline's noise in this frame, ``disagreement_px`` the RMS of the
+    residuals a rigid shift of that view explains (its disagreement with the other views, e.g.
+    from calibration error), ``misfit_px`` the RMS misfit left once that shift is removed.
     """
 
     tip_world: np.ndarray
@@ -67,6 +89,10 @@ class TipRefinement:
     shift_m: float = float("nan")
     converged: bool = False
     iterations: int = 0
+    cov_world_m2: np.ndarray | None = None
+    noise_px: Mapping[str, float] = field(default_factory=dict)
+    disagreement_px: Mapping[str, float] = field(default_factory=dict)
+    misfit_px: Mapping[str, float] = field(default_factory=dict)
 
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
@@ -250,12 +276,14 @@ def refine_tip(
     cameras: Mapping[str, Camera],
     catheter: Catheter,
     *,
-    iterations: int = 15,
+    iterations: int = 20,
     gate_px: tuple[float, ...] = (40.0, 15.0, 5.0, 3.0),
     roi_margin_m: float = 1.5e-3,
     min_points: int = 30,
     gate_settle_m: float = 50e-6,
     max_rms_px: float = 0.6,
+    max_disagreement_px: float = 3.0,
+    reweight: bool = True,
     occluders_world: np.ndarray | None = None,
 ) -> TipRefinement:
     """Refine the tip (distal cap centre of the magnet) by fitting the magnet's outline.
@@ -266,7 +294,10 @@ def refine_tip(
     ignored, one value per Gauss-Newton iteration (the last repeats). Raises ``ValueError``
     when the magnet leaves a camera's image, a camera's silhouette has too few outline points
     near the magnet, fewer than two cameras support the fit, or the fitted outline misfits a
-    silhouette by more than ``max_rms_px`` RMS. ``gate_settle_m``: a gate is narrowed once
+    silhouette by more than ``max_rms_px`` RMS or 1.5 times its outline noise, whichever is
+    larger, or one view's outline is shifted against the others' by more
+    than ``max_disagreement_px`` RMS. ``reweight``: weigh each camera by its own residuals at
+    the last gate (module docstring). ``gate_settle_m``: a gate is narrowed once
     the Gauss-Newton step falls below it (or after 4 iterations at it).
     ``occluders_world``: centreline points (K, 3) m of body parts that may cross the magnet's
     image (e.g. the refined body of :mod:`pipeline.centreline`, up to ~a magnet radius before
@@ -325,6 +356,9 @@ def refine_tip(
     converged = False
     it = 0
     last: dict[str, np.ndarray] = {}
+    lin: dict[str, tuple[np.ndarray, ...]] = {}  # J rows, normals, order, points
+    weight = dict.fromkeys(names, 1.0)  # per camera: 1 / (its points' variance x tau)
+    reweighted = 0
     g, at_gate = 0, 0  # current gate and iterations spent at it
     for it in range(1, iterations + 1):  # noqa: B007 (the count is reported)
         gate = gate_px[g]
@@ -384,8 +418,12 @@ def refine_tip(
             # d = n . (p - q), q = (1 - s) a + s b: dd/dx = -n . ((1 - s) da/dx + s db/dx)
             # (the change of n and s does not enter to first order)
             dq = (1.0 - s_e)[:, None, None] * Juv[ia] + s_e[:, None, None] * Juv[ib]
-            rows.append(-np.einsum("nk,nkj->nj", nrm, dq))
-            rhs.append(d)
+            Jn = -np.einsum("nk,nkj->nj", nrm, dq)
+            # the points' order along the outline (hull edges by angle, position on the edge)
+            lin[n] = (Jn, nrm, np.argsort(edge + s_e, kind="stable"), P[keep])
+            sw = np.sqrt(weight[n])
+            rows.append(sw * Jn)
+            rhs.append(sw * d)
         J = np.vstack(rows)
         f0 = np.concatenate(rhs)
         # tilt columns scaled to metres at the magnet's length for a balanced system
@@ -401,7 +439,18 @@ def refine_tip(
         step_m = max(np.linalg.norm(delta[:3]), np.linalg.norm(delta[3:]) * length)
         at_gate += 1
         if g == len(gate_px) - 1:
-            if step_m < 2e-6:
+            # at the last gate the points are the magnet's: weigh each camera by its own
+            # misfit (iteratively reweighted least squares), so that a camera whose outline
+            # disagrees with the other's (a calibration error) pulls the shape less; twice
+            # (two weights settle at once), then held so that the steps converge
+            settled = True
+            if reweight and reweighted < 2:
+                new = {n: 1.0 / _point_variance(last[n][lin[n][2]]) for n in names}
+                # the first sets the scale; a change of the cameras' ratio over 10 % re-solves
+                ratio = [new[n] / weight[n] for n in names]
+                settled = reweighted > 0 and max(ratio) / min(ratio) < 1.1
+                weight, reweighted = new, reweighted + 1
+            if settled and step_m < 2e-6:
                 converged = True
                 break
         # a wide gate holds until the pose has settled (the start may be millimetres off):
@@ -410,16 +459,41 @@ def refine_tip(
             g, at_gate = g + 1, 0
     t, u = _pose(x, u0, e1, e2)
     rms = {n: float(np.sqrt(np.mean(last[n] ** 2))) for n in names}
-    worst = max(rms, key=rms.get)
-    # crack points lie within half a pixel of the true edge (RMS ~0.3 px on a fitted outline,
-    # 0.25-0.36 px measured on segmented helix frames); a pose stuck on the body's or another
-    # part's outline leaves a larger misfit (0.7-1.7 px from starts 2-4 mm off)
-    if rms[worst] > max_rms_px:
+    # per camera: the outline's noise in this frame (scatter about its running mean along the
+    # outline), the image shift that best explains its residuals (the views' disagreement)
+    # and the misfit left once it is removed (the shape's own)
+    noise, shift_px, shape_rms = {}, {}, {}
+    for n in names:
+        Jn, nrm, order, _ = lin[n]
+        noise[n] = local_scatter(last[n][order], _NOISE_WINDOW)
+        # the share of the residuals that a small similarity of this view's image explains
+        # (a shift, scale and turn about the magnet's image: what a calibration error does to
+        # it; a motion along a direction few normals see is not resolved and does not count)
+        sb = _similarity_part(lin[n][3], nrm, last[n])
+        shift_px[n] = float(np.sqrt(np.mean(sb**2)))
+        shape_rms[n] = float(np.sqrt(np.mean((last[n] - sb) ** 2)))
+    # crack points lie within half a pixel of the true edge (scatter ~0.25 px on a fitted
+    # outline of a clean mask); a pose stuck on the body's or another part's outline leaves a
+    # larger misfit (0.7-1.7 px from starts 2-4 mm off). The gate follows the outline's noise
+    # in this frame (a noisy segmentation scatters its edges more), and it judges the shape's
+    # misfit: a shift of one view against the other is a calibration error, reported
+    # (``disagreement_px``), not a reason to refuse
+    gates = {n: max(max_rms_px, _GATE_PER_NOISE * noise[n]) for n in names}
+    worst = max(names, key=lambda n: shape_rms[n] / gates[n])
+    if shape_rms[worst] > gates[worst]:
         raise ValueError(
             f"refine_tip: camera {worst!r}: the magnet's outline misfits the silhouette by "
-            f"{rms[worst]:.2f} px RMS (> {max_rms_px:g} px) after {it} iterations"
+            f"{shape_rms[worst]:.2f} px RMS (> {gates[worst]:.2f} px at outline noise "
+            f"{noise[worst]:.2f} px) after {it} iterations"
+        )
+    if max(shift_px.values()) > max_disagreement_px:
+        w = max(shift_px, key=shift_px.get)
+        raise ValueError(
+            f"refine_tip: camera {w!r}: the magnet's outline is {shift_px[w]:.2f} px off the "
+            f"other views' (> {max_disagreement_px:g} px)"
         )
     counts = {n: int(last[n].size) for n in names}
+    cov5 = _covariance(lin, last, names, cameras, t, length)
     return TipRefinement(
         tip_world=t.copy(),
         direction_world=u,
@@ -428,4 +502,72 @@ def refine_tip(
         shift_m=float(np.linalg.norm(t - tip0)),
         converged=converged,
         iterations=it,
+        cov_world_m2=cov5[:3, :3].copy(),
+        noise_px=noise,
+        disagreement_px=shift_px,
+        misfit_px=shape_rms,
     )
+
+
+# the gate on the shape's misfit in units of the outline's noise in the frame. A fitted
+# outline misfits by its noise (measured: 1.0-1.2x on noisy outlines, tests/test_tip.py), a
+# pose on the wrong outline by more (1.8-2.4x); a clean mask's noise is 0.2-0.28 px, so its
+# gate stays max_rms_px (0.6 px)
+_GATE_PER_NOISE = 1.5
+# outline points over which the noise is told from the misfit: ~12 px of outline, longer than
+# a noisy edge's wobble (a few px) and shorter than the magnet's sides and cap (~80-130 px)
+_NOISE_WINDOW = 25
+
+
+def _similarity_part(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The least-squares part of the residuals r (N,) px that a small similarity of the image
+    (shift b, scale s and turn a about the points' centroid c) explains: a point p moves by
+    b + s (p - c) + a perp(p - c), its residual by n . that. Only a shift where the normals
+    do not turn round the outline (points on one straight edge, whose distances to it a
+    scale and turn would reproduce exactly)."""
+    w = np.linalg.eigvalsh(nrm.T @ nrm / max(len(nrm), 1))
+    if w[0] < 0.1:
+        return nrm @ np.linalg.lstsq(nrm, r, rcond=None)[0]
+    q = pts - pts.mean(axis=0)
+    turn = nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1]
+    A = np.column_stack([nrm[:, 0], nrm[:, 1], np.einsum("ij,ij->i", nrm, q), turn])
+    return A @ np.linalg.lstsq(A, r, rcond=None)[0]
+
+
+def _point_variance(r_ordered: np.ndarray) -> float:
+    """A camera's per-point residual variance (px^2) times the residuals' correlation time
+    along the outline: the variance an independent point would need to carry the same
+    information (pipeline/uncertainty.py)."""
+    var = float(np.mean(r_ordered**2))
+    return max(var, 1e-4) * correlation_time(r_ordered)
+
+
+def _covariance(lin, last, names, cameras, tip_world, length) -> np.ndarray:
+    """Covariance (5, 5) of the pose [t (m), tilts] from the last Gauss-Newton system.
+
+    Each camera's points are weighted by the inverse of their variance times their correlation
+    time (:func:`_point_variance`), so ``H = sum_c J_c^T J_c / (var_c tau_c)`` is the information
+    of the outline and ``H^-1`` the pose's covariance (Gauss-Newton at the solution). The rig's
+    calibration uncertainty, where the rig file gives it, adds ``S_c Sigma_c S_c^T``: a
+    calibration error moves camera c's image of the magnet (rigidly, over its few mm) by
+    ``G_c dp`` px, each residual by ``-n_i . G_c dp``, and the pose by ``H^-1 J_c^T W_c N_c G_c
+    dp``."""
+    H = np.zeros((5, 5))
+    wts = {}
+    for n in names:
+        Jn, _, order, _ = lin[n]
+        wts[n] = 1.0 / _point_variance(last[n][order])
+        H += wts[n] * (Jn.T @ Jn)
+    # tilt columns scaled to metres at the magnet's length, as in the solve
+    D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
+    Hinv = D[:, None] * np.linalg.inv(D[:, None] * H * D[None, :]) * D[None, :]
+    cov = Hinv.copy()
+    for n in names:
+        Sigma = calibration_covariance(cameras[n])
+        if Sigma is None:
+            continue
+        Jn, nrm, _, _ = lin[n]
+        G = pixel_calibration_jacobian(cameras[n], tip_world)
+        S = Hinv @ (wts[n] * (Jn.T @ nrm)) @ G  # (5, 10)
+        cov += S @ Sigma @ S.T
+    return 0.5 * (cov + cov.T)

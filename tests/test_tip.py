@@ -174,3 +174,149 @@ def test_compiled_edge_distance_matches_the_numpy_reference():
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=0, atol=1e-9)
     assert (got[0] < 0).any() and (got[0] > 0).any()
+
+
+# ---------------------------------------------------------------------------------------------
+# gates that follow the data, the covariance, calibration error (issue 13, items 3, 5, 6)
+
+
+def _noisy_masks(rig, cat, pts, masks, rng, sigma, corr_px=1.0):
+    """The exact masks re-thresholded at 50 % after an optics blur (1 px) with correlated
+    noise added (white noise smoothed over ``corr_px`` and scaled to ``sigma`` of the edge
+    step, as a sensor's noise after demosaicing or compression), then opened and closed (3 x 3)
+    as segmentation does, in a box about the magnet: an outline that wobbles by ~``sigma`` /
+    gradient (~0.4 per px) over a few pixels."""
+    import cv2
+
+    out = {}
+    for n, m in masks.items():
+        uv = rig.cameras[n].project(pts[-120:])
+        x0, y0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 30, 0)
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 30
+        soft = cv2.GaussianBlur(m[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.0)
+        w = cv2.GaussianBlur(rng.normal(size=soft.shape).astype(np.float32), (0, 0), corr_px)
+        b = ((soft + sigma * w / w.std()) > 0.5).astype(np.uint8)
+        k3 = np.ones((3, 3), np.uint8)
+        b = cv2.morphologyEx(cv2.morphologyEx(b, cv2.MORPH_OPEN, k3), cv2.MORPH_CLOSE, k3)
+        mm = m.copy()
+        mm[y0:y1, x0:x1] = b > 0
+        out[n] = mm
+    return out
+
+
+@pytest.fixture(scope="module")
+def arc_frame(rig):
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat.length_m, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    fit = _perturbed_fit(pts, 5, np.random.default_rng(1), shift_m=0.3e-3, tilt_rad=0.035)
+    return cat, pts, masks, fit
+
+
+def test_covariance_matches_monte_carlo(rig, arc_frame):
+    """One rendered frame, its outlines perturbed 60 times with known correlated noise: the
+    empirical covariance of the refined tip against the predicted one (the mean of the trials').
+
+    Measured: eigenvalues of C_pred^-1 C_emp 0.70-1.15, mean NEES 2.85 about the trials' mean
+    and 3.03 about the truth. The bounds allow a factor 2.5 in variance either way: the extreme
+    eigenvalues of a 60-sample covariance scatter by ~+-40 %, and the prediction also holds the
+    fixed staircase of this one frame's digitised edges, which the trials' scatter about their
+    mean does not. Without the correlation time (tau = 1: the points as independent) the
+    predicted variance is ~5x too small and this test fails."""
+    cat, pts, masks, fit = arc_frame
+    rng = np.random.default_rng(0)
+    tips, covs = [], []
+    for _ in range(60):
+        res = refine_tip(fit, _noisy_masks(rig, cat, pts, masks, rng, 0.2), rig.cameras, cat)
+        tips.append(res.tip_world)
+        covs.append(res.cov_world_m2)
+    tips, covs = np.array(tips), np.array(covs)
+    emp = np.cov(tips.T)
+    pred = covs.mean(axis=0)
+    ev = np.sort(np.linalg.eigvals(np.linalg.solve(pred, emp)).real)
+    print("eigenvalues of C_pred^-1 C_emp", ev)
+    assert 0.4 < ev[0] and ev[-1] < 2.5
+    from pipeline.uncertainty import coverage
+
+    about_truth = coverage(list(tips - pts[-1]), list(covs))
+    print(about_truth)
+    assert 1.5 < about_truth["nees_mean"] < 6.0
+    assert about_truth["coverage"] >= 0.85
+
+
+def test_gates_follow_the_outline_noise(rig, arc_frame):
+    """A clean frame's outline noise is below 0.3 px, so its gate is the fixed 0.6 px of
+    before; frames with about three times that noise misfit by 0.7-0.95 px RMS, which the
+    fixed gate refused, and are refined (measured: tips 8-54 um off, predicted sd 9-24 um);
+    a start on the wrong outline is still refused."""
+    cat, pts, masks, fit = arc_frame
+    clean = refine_tip(fit, masks, rig.cameras, cat)
+    assert all(v < 0.3 for v in clean.noise_px.values())
+    rng = np.random.default_rng(5)
+    over_fixed_gate = 0
+    for _ in range(8):
+        noisy = _noisy_masks(rig, cat, pts, masks, rng, 0.25)
+        res = refine_tip(fit, noisy, rig.cameras, cat)  # raises if refused
+        assert max(res.noise_px.values()) > 0.5
+        assert np.linalg.norm(res.tip_world - pts[-1]) < 0.08e-3
+        over_fixed_gate += max(res.rms_px.values()) > 0.6
+    assert over_fixed_gate >= 6
+    # 2 mm back along the body and 15 degrees off: converges onto the body's outline
+    _, pts0 = _arc(20.0, cat.length_m - 0.002, 0.3)
+    wrong = _perturbed_fit(pts0, 5, np.random.default_rng(5), 0.0, np.deg2rad(15.0))
+    with pytest.raises(ValueError, match="misfits the silhouette"):
+        refine_tip(wrong, masks, rig.cameras, cat)
+
+
+def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
+    """Images from the true rig, tracked with rigs drawn as a good calibration leaves them
+    (pipeline/simulate/imaging.py CalibrationError): never refused, the disagreement of the
+    views reported, and the tip where the perfect method would put it (the true tip's images
+    triangulated with the nominal rig, pipeline/validate/imaging.py): RMS over eight draws
+    within 1.5x of the bound's error, and nearer to the bound's tip than to the truth.
+    Measured: 1.18x; the reweighted fit moves the tip by ~3 % of the bound's error (either
+    way), so the gain of item 6 is not refusing, not the weights.
+
+    With the calibration sigmas in the rig file the covariance covers the error: a
+    calibration's 1-sigma error is ~0.1-0.2 mm here; without them the covariance holds only
+    what the error leaves in the outlines' misfit (a clean frame's ~3 um becomes ~40 um)."""
+    import dataclasses
+
+    from pipeline.simulate.imaging import CalibrationError
+    from pipeline.validate.imaging import perfect_method_tips
+
+    cat, pts, masks, fit = arc_frame
+    ce = CalibrationError()
+    ours, bound, to_bound, nees_values = [], [], [], []
+    for seed in range(8):
+        bad = ce.perturb(rig, np.random.default_rng(seed))
+        b = perfect_method_tips(rig, bad, pts[-1][None])[0]
+        res = refine_tip(fit, masks, bad.cameras, cat)
+        assert set(res.disagreement_px) == {"top", "side"}
+        ours.append(np.linalg.norm(res.tip_world - pts[-1]))
+        bound.append(np.linalg.norm(b - pts[-1]))
+        to_bound.append(np.linalg.norm(res.tip_world - b))
+        cams = {
+            n: dataclasses.replace(
+                c,
+                sigma_f_px=ce.sigma_focal_rel * c.K[0, 0],
+                sigma_c_px=ce.sigma_pp_px,
+                sigma_rot_rad=np.radians(ce.sigma_rot_deg),
+                sigma_t_m=ce.sigma_trans_m,
+            )
+            for n, c in bad.cameras.items()
+        }
+        with_sigma = refine_tip(fit, masks, cams, cat)
+        np.testing.assert_allclose(with_sigma.tip_world, res.tip_world, atol=1e-12)
+        # without the sigmas only the misfit the error leaves in the outlines counts
+        assert np.trace(with_sigma.cov_world_m2) > 3 * np.trace(res.cov_world_m2)
+        d = res.tip_world - pts[-1]
+        nees_values.append(float(d @ np.linalg.solve(with_sigma.cov_world_m2, d)))
+
+    def rms(v):
+        return float(np.sqrt(np.mean(np.square(v))))
+
+    print(f"ours {rms(ours) * 1e3:.3f} mm, bound {rms(bound) * 1e3:.3f} mm, NEES {nees_values}")
+    assert rms(ours) <= 1.5 * rms(bound)
+    assert rms(to_bound) < 1.5 * rms(bound)
+    assert np.mean(nees_values) < 12.0  # 3 for the draws' distribution; 8 draws scatter
