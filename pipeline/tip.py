@@ -93,6 +93,7 @@ class TipRefinement:
     noise_px: Mapping[str, float] = field(default_factory=dict)
     disagreement_px: Mapping[str, float] = field(default_factory=dict)
     misfit_px: Mapping[str, float] = field(default_factory=dict)
+    triangulated: bool = False
 
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
@@ -284,6 +285,7 @@ def refine_tip(
     max_rms_px: float = 0.6,
     max_disagreement_px: float = 3.0,
     reweight: bool = True,
+    triangulate_disagreement: bool = True,
     occluders_world: np.ndarray | None = None,
 ) -> TipRefinement:
     """Refine the tip (distal cap centre of the magnet) by fitting the magnet's outline.
@@ -494,19 +496,71 @@ def refine_tip(
         )
     counts = {n: int(last[n].size) for n in names}
     cov5 = _covariance(lin, last, names, cameras, t, length)
+    # views that disagree beyond what the outline's noise explains (a calibration error): the
+    # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
+    # its axis and length too, which can move the tip by several times what the error does to
+    # a point. Then the tip is each view's own image of it (the fitted tip's projection moved
+    # by that view's similarity), triangulated with equal weights per camera, as the
+    # perfect method of issue 13 (item 6) does with the true images
+    significant = [
+        shift_px[n]
+        > _DISAGREE_SIGMAS
+        * noise[n]
+        * np.sqrt(4.0 * correlation_time(last[n][lin[n][2]]) / max(last[n].size, 1))
+        for n in names
+    ]
+    tip_world = t.copy()
+    if triangulate_disagreement and any(significant):
+        tip_world = _triangulated_tip(lin, last, names, cameras, t)
     return TipRefinement(
-        tip_world=t.copy(),
+        tip_world=tip_world,
         direction_world=u,
         rms_px=rms,
         n_points=counts,
-        shift_m=float(np.linalg.norm(t - tip0)),
+        shift_m=float(np.linalg.norm(tip_world - tip0)),
         converged=converged,
         iterations=it,
         cov_world_m2=cov5[:3, :3].copy(),
         noise_px=noise,
         disagreement_px=shift_px,
         misfit_px=shape_rms,
+        triangulated=bool(triangulate_disagreement and any(significant)),
     )
+
+
+# a view's disagreement (the RMS its similarity explains) is significant beyond this many
+# times what the outline's noise alone gives it (noise x sqrt(4 parameters x tau / points))
+_DISAGREE_SIGMAS = 3.0
+
+
+def _triangulated_tip(lin, last, names, cameras, t: np.ndarray) -> np.ndarray:
+    """The tip (3,) from each view's own image of it: the fitted tip's projection moved by
+    the similarity (about it) that best fits that view's residuals, shrunk towards none along
+    directions fewer than ~10 outline points see (a shift along the magnet's image axis rests
+    on its cap alone), then triangulated with equal weights (Gauss-Newton from t)."""
+    uv = {}
+    for n in names:
+        _, nrm, _, P = lin[n]
+        c = cameras[n].project(t[None])[0]
+        q = P - c
+        turn = nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1]
+        scale = max(float(np.sqrt(np.mean(np.sum(q * q, axis=1)))), 1.0)
+        A = np.column_stack(
+            [nrm[:, 0], nrm[:, 1], np.einsum("ij,ij->i", nrm, q) / scale, turn / scale]
+        )
+        beta = np.linalg.solve(A.T @ A + 10.0 * np.eye(4), A.T @ last[n])
+        uv[n] = c + beta[:2]
+    x = t.copy()
+    h = 1e-6
+    for _ in range(3):
+        rows, res = [], []
+        for n in names:
+            pr = cameras[n].project(np.vstack([x, x + h * np.eye(3)]))
+            rows.append(((pr[1:] - pr[0]) / h).T)
+            res.append(pr[0] - uv[n])
+        J, r = np.vstack(rows), np.concatenate(res)
+        x = x - np.linalg.solve(J.T @ J, J.T @ r)
+    return x
 
 
 # the gate on the shape's misfit in units of the outline's noise in the frame. A fitted

@@ -284,3 +284,49 @@ def test_a_body_that_continues_into_a_sheath_keeps_its_base(rig):
     print(f"sheath: base {1e6 * along:.1f} um along, {1e6 * across:.1f} um across")
     assert abs(along - 0.2e-3) < 30e-6
     assert across < 30e-6
+
+
+def _noisy(masks: dict, sigma: float, rng, corr_px: float = 1.0) -> dict:
+    """Masks re-thresholded at 50 % after an optics blur (1 px) with correlated noise of
+    ``sigma`` of the edge step added (as tests/test_tip.py), opened and closed (3 x 3)."""
+    import cv2
+
+    k3 = np.ones((3, 3), np.uint8)
+    out = {}
+    for n, m in masks.items():
+        soft = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 1.0)
+        w = cv2.GaussianBlur(rng.normal(size=soft.shape).astype(np.float32), (0, 0), corr_px)
+        b = ((soft + sigma * w / w.std()) > 0.5).astype(np.uint8)
+        b = cv2.morphologyEx(cv2.morphologyEx(b, cv2.MORPH_OPEN, k3), cv2.MORPH_CLOSE, k3)
+        out[n] = b > 0
+    return out
+
+
+def test_gates_follow_the_outline_noise(rig):
+    """The misfit and shift gates are for a clean mask's outline noise (edge_noise_px <=
+    0.3 px: the gates are as given) and grow with the noise measured in the frame. A gate set
+    just below what a start wandering 0.2 mm moves refuses the clean frame and passes the same
+    start on masks whose outline is ~2x noisier (the gate grows with edge_noise_px / 0.3), and
+    the noisy frame's body is still within 40 um of the truth on average."""
+    cat = bigmag_catheter()
+    s, pts = _arc(20.0, cat, 0.3)
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    start = _carved_like(pts, s, np.random.default_rng(4), 0.2e-3)
+    magnet = _magnet_pose(pts, s, cat)
+    clean = refine_centreline(start, masks, rig.cameras, cat, magnet=magnet)
+    assert all(v <= 0.3 for v in clean.edge_noise_px.values())
+    gate = 0.9 * clean.shift_rms_m
+    with pytest.raises(ValueError, match="moved"):
+        refine_centreline(start, masks, rig.cameras, cat, magnet=magnet, max_shift_m=gate)
+    noisy = _noisy(masks, 0.25, np.random.default_rng(1))
+    res = refine_centreline(start, noisy, rig.cameras, cat, magnet=magnet, max_shift_m=gate)
+    assert min(res.edge_noise_px.values()) > 0.45
+    sc = np.concatenate(
+        [[0.0], np.cumsum(np.linalg.norm(np.diff(res.centerline_world, axis=0), axis=1))]
+    )
+    body = res.centerline_world[sc <= sc[-1] - cat.magnet_length_m]
+    assert _distance(pts, body).mean() < 40e-6  # measured 29 um (clean: ~5 um)
+    # the misfit gate: the clean frame's midline RMS as the gate refuses it, not the noisy one's
+    rms_gate = 0.9 * max(clean.rms_px.values())
+    with pytest.raises(ValueError, match="misfit"):
+        refine_centreline(start, masks, rig.cameras, cat, magnet=magnet, max_rms_px=rms_gate)
