@@ -251,7 +251,7 @@ def extrinsics_from_origin_board(
             "translation_mm": float(1e3 * np.linalg.norm(std[3:])),
         }
     return RigCalibration(
-        rig=Rig(cams),
+        rig=Rig(_with_pose_sigmas(cams, pose_std)),
         method="origin-board (solvePnP per camera)",
         board=board,
         T_world_board=T_wb,
@@ -401,7 +401,7 @@ def extrinsics_from_views(
         T = p.pop("T_b_a")
         p["T_b_a"] = T.tolist()
     return RigCalibration(
-        rig=Rig(cams),
+        rig=Rig(_with_pose_sigmas(cams, pose_std)),
         method="synchronised views (stereoCalibrate pairs + bundle adjustment)",
         board=board,
         T_world_board=T_wb,
@@ -503,6 +503,24 @@ def _pose_covariance(sol, names, vis):
     slices = {("cam", n): slice(6 * i, 6 * i + 6) for i, n in enumerate(names)}
     slices.update({("view", k): slice(6 * (nc + s), 6 * (nc + s) + 6) for s, k in enumerate(vis)})
     return sol.x.copy(), cov, slices
+
+
+def _with_pose_sigmas(cams: dict[str, Camera], pose_std: dict[str, dict]) -> dict[str, Camera]:
+    """The cameras with the pose's 1-sigma per axis in the rig file (Camera.sigma_rot_rad,
+    sigma_t_m): the rotation's and the centre's norms over three axes, divided by sqrt 3 (a
+    shift of the camera-frame translation moves the centre by as much)."""
+    from dataclasses import replace
+
+    out = {}
+    for n, c in cams.items():
+        ps = pose_std.get(n) or {}
+        rot, tr = ps.get("rotation_deg"), ps.get("translation_mm")
+        out[n] = replace(
+            c,
+            sigma_rot_rad=None if rot is None else float(np.radians(rot) / np.sqrt(3.0)),
+            sigma_t_m=None if tr is None else float(tr * 1e-3 / np.sqrt(3.0)),
+        )
+    return out
 
 
 def _world_pose_std(x, cov, slices, cam, reference_view, T_wb) -> dict:

@@ -312,6 +312,10 @@ class IntrinsicsResult:
     date: str = field(default_factory=_now)
 
     def to_camera(self, T_cam_world: np.ndarray | None = None) -> Camera:
+        def mean_std(*keys):  # the calibration's 1-sigma of the focal lengths / centre
+            v = [self.std[k] for k in keys if k in self.std and np.isfinite(self.std[k])]
+            return float(np.mean(v)) if v else None
+
         return Camera(
             self.camera,
             self.K,
@@ -319,6 +323,8 @@ class IntrinsicsResult:
             np.eye(4) if T_cam_world is None else T_cam_world,
             self.image_size,
             self.rms_px,
+            sigma_f_px=mean_std("fx", "fy"),
+            sigma_c_px=mean_std("cx", "cy"),
         )
 
     @property

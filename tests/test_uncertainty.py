@@ -131,3 +131,18 @@ def test_rig_file_round_trips_the_calibration_sigmas(tmp_path):
     # a rig file without them (all older ones) loads as before
     plain = Rig({"c": _camera()})
     assert "sigma" not in plain.dumps()
+
+
+def test_calibrate_writes_the_intrinsics_sigmas():
+    """``cathtrack calibrate``'s cameras carry the calibration's 1-sigma (OpenCV's intrinsic
+    standard deviations) into the rig file."""
+    from calibration.intrinsics import IntrinsicsResult
+
+    K = np.array([[4000.0, 0, 640], [0, 4010.0, 512], [0, 0, 1]])
+    res = IntrinsicsResult(
+        "c", (1280, 1024), K, np.zeros(5), 0.2,
+        {"fx": 3.0, "fy": 5.0, "cx": 0.4, "cy": 0.6}, "k1k2", 0, None, [],
+    )  # fmt: skip
+    cam = res.to_camera()
+    assert cam.sigma_f_px == pytest.approx(4.0) and cam.sigma_c_px == pytest.approx(0.5)
+    assert cam.sigma_rot_rad is None
