@@ -108,6 +108,12 @@ class SegmentationConfig(_Section):
         description="with a tube prior, the edge is at half the contrast within "
         "this many tube widths (a shadow beside the body falls below it)",
     )
+    tube_close_fraction: float = Field(
+        0.5,
+        ge=0,
+        description="with a tube prior, fill concavities narrower than this many tube widths "
+        "(x2) where the smoothed difference is above the noise (0 = off)",
+    )
     min_contrast_of_main: float = Field(
         0.5,
         ge=0,

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import SegmentationConfig
-from pipeline.segmentation.kernels import _count_box, _label_areas
+from pipeline.segmentation.kernels import _count_box, _label_areas, block_means
 from pipeline.segmentation.prior import TubePrior
 from pipeline.segmentation.stats import (
     FrameStats,
@@ -144,9 +144,7 @@ def segment_one(
         cx1, cy1 = min(-(-x1 // f), Wc), min(-(-y1 // f), Hc)
     if cx1 <= cx0 or cy1 <= cy0:
         return np.zeros((H, W), bool), _empty_quality(sigma, st)
-    sl = np.s_[cy0 * f : cy1 * f, cx0 * f : cx1 * f]
-    size = (cx1 - cx0, cy1 - cy0)
-    ic = cv2.resize(g_img[sl], size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    ic = block_means(g_img[cy0 * f : cy1 * f, cx0 * f : cx1 * f], f)
     bc = prep["coarse"][cy0:cy1, cx0:cx1]
     if st.applied:
         bc = bc * np.float32(st.gain) + np.float32(st.offset_dn)
@@ -210,8 +208,17 @@ def segment_one(
         cv2.bitwise_and(raw, cv2.compare(cv2.multiply(ds, 2.0), peak, cv2.CMP_GE), dst=raw)
         if shadow is not None:
             cv2.bitwise_and(raw, cv2.bitwise_not(shadow), dst=raw)
+    fillable = None
+    if prior is not None and cfg.tube_close_fraction > 0:
+        # what a concavity of the silhouette may be filled with (_select): pixels that differ
+        # from the background in a difference smoothed over ~2 px, above k_weak of its noise
+        s2 = 2.0
+        k2 = 2 * math.ceil(3 * s2) + 1
+        d2 = cv2.GaussianBlur(d, (k2, k2), s2, borderType=cv2.BORDER_REPLICATE)
+        s2n = sigma * min(1.0, gaussian_noise_gain(s2) * max(st.correlation, 1.0))
+        fillable = cv2.compare(d2, float(max(cfg.k_weak * s2n, cfg.min_weak_dn)), cv2.CMP_GT)
     mask = np.zeros((H, W), dtype=bool)
-    kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d)
+    kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d, fillable)
     mask[y0:y1, x0:x1] = kept > 0
     if roi is not None:  # the block-aligned box can reach a few pixels past the ROI
         rx0, ry0, rx1, ry1 = _clip_box(roi, W, H)
@@ -245,15 +252,7 @@ def _prepared(background: np.ndarray, img_ndim: int, f: int, step: int, camera: 
     if bg.ndim == 3 and img_ndim == 2:
         bg = mono(bg)
     g = mono(bg)
-    Hc, Wc = g.shape[0] // f, g.shape[1] // f
-    out = {
-        "bg": bg,
-        "grey": g,
-        "bands": background_bands(g, f, step),
-        "coarse": cv2.resize(g[: Hc * f, : Wc * f], (Wc, Hc), interpolation=cv2.INTER_AREA).astype(
-            np.float32
-        ),
-    }
+    out = {"bg": bg, "grey": g, "bands": background_bands(g, f, step), "coarse": block_means(g, f)}
     try:
         ref = weakref.ref(background)
     except TypeError:  # not weak-referenceable (a list): not cached
@@ -280,12 +279,16 @@ def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float) -> np.nda
     wide = cv2.compare(dist, 0.65 * tube_width_px, cv2.CMP_GT)
     if not cv2.countNonZero(wide):
         return None
-    zone = cv2.dilate(wide, np.ones((2 * R + 1, 2 * R + 1), np.uint8))
+    # within R of a wide pixel, and the block means' peak within R: both on the blocks
+    size = (raw.shape[1], raw.shape[0])
     rc = -(-R // f)
-    pc = cv2.dilate(cv2.blur(dc_box, (3, 3)), np.ones((2 * rc + 1, 2 * rc + 1), np.uint8))
-    pc = cv2.resize(pc, (raw.shape[1], raw.shape[0]), interpolation=cv2.INTER_NEAREST)
+    ker = np.ones((2 * rc + 1, 2 * rc + 1), np.uint8)
+    wide_c = cv2.resize(wide, (dc_box.shape[1], dc_box.shape[0]), interpolation=cv2.INTER_AREA)
+    zone = cv2.resize(cv2.dilate(wide_c, ker), size, interpolation=cv2.INTER_NEAREST)
+    pc = cv2.dilate(cv2.blur(dc_box, (3, 3)), ker)
+    pc = cv2.resize(pc, size, interpolation=cv2.INTER_NEAREST)
     faint = cv2.compare(cv2.multiply(ds, 2.0), pc, cv2.CMP_LT)
-    return cv2.bitwise_and(zone, faint)
+    return cv2.bitwise_and(cv2.compare(zone, 0, cv2.CMP_GT), faint)
 
 
 def _clip_box(roi: Box, W: int, H: int) -> Box:
@@ -311,7 +314,7 @@ def _empty_quality(sigma: float, st: FrameStats | None) -> dict[str, float]:
     }
 
 
-def _select(raw, ds, origin, image_wh, cfg, prior, thr, d):
+def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     """Morphology, components, holes on ``raw`` (uint8 box at ``origin``): the kept mask
     (uint8) and the quality figures (``_kept_px``, ``_mean_contrast_dn`` for the caller)."""
     x0, y0 = origin
@@ -364,12 +367,14 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d):
         if means is not None and means[k] < cfg.min_contrast_of_main * means[main]:
             continue
         keep.append(k)
-    lut = np.zeros(n, np.uint8)
-    lut[keep] = 255
-    sub8 = lut[labels]
+    sub8 = cv2.compare(labels, keep[0], cv2.CMP_EQ)  # a compare each: cheaper than a LUT
+    for k in keep[1:]:
+        cv2.bitwise_or(sub8, cv2.compare(labels, k, cv2.CMP_EQ), dst=sub8)
+    if fillable is not None:
+        _close_tube(sub8, fillable, cfg.tube_close_fraction * prior.tube_width_px)
     if cfg.fill_holes_px > 0:
-        _fill_holes(sub8, cfg.fill_holes_px)
-    kept = int(cv2.countNonZero(sub8))
+        _fill_holes(sub8, cfg.fill_holes_px, None if prior is None else prior.tube_width_px)
+    kept, (bx, by, bw, bh) = _count_box(sub8)
     q["_kept_px"] = kept
     share = min(1.0, kept / max(n_fg, 1))
     if d is not None and kept:
@@ -379,7 +384,6 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d):
     else:
         contrast = 1.0
     q["quality"] = float(share * contrast)
-    bx, by, bw, bh = cv2.boundingRect(sub8)
     touches = (x0 + bx == 0 or y0 + by == 0 or x0 + bx + bw == W or y0 + by + bh == H) and kept > 0
     q["touches_border"] = 1.0 if touches else 0.0
     q["base_found"] = base_found
@@ -390,11 +394,35 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d):
     return sub8, q
 
 
-def _fill_holes(sub8: np.ndarray, max_px: int) -> None:
+def _close_tube(sub8: np.ndarray, fillable: np.ndarray, r: float) -> None:
+    """Fill the silhouette's concavities narrower than ``2 r`` (a Euclidean closing by a disc
+    of radius r, from two distance transforms) where the image differs from the background
+    at all (``fillable``) and the notch is of a tube's size, in place. The body is a tube: a stretch of a light catheter in
+    front of a backdrop nearly as bright cuts a notch into its outline, below the sharp
+    threshold but still above the noise of a smoothed difference."""
+    dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(sub8), cv2.DIST_L2, 3), r, cv2.CMP_LE)
+    closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), r, cv2.CMP_GT)
+    gap = cv2.bitwise_and(cv2.bitwise_and(closed, fillable), cv2.bitwise_not(sub8))
+    if not cv2.countNonZero(gap):
+        return
+    # only a notch of a tube's size (area at least half a tube width squared): the closing
+    # also rounds every concave corner (where the body meets the wider magnet: ~20 px each),
+    # which the outline fits of the tip must keep sharp
+    n, labels = cv2.connectedComponentsWithAlgorithm(gap, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    areas = _label_areas(labels, n)
+    for k in np.flatnonzero(areas[1:] >= 0.5 * (2 * r) ** 2) + 1:
+        cv2.bitwise_or(sub8, cv2.compare(labels, int(k), cv2.CMP_EQ), dst=sub8)
+
+
+def _fill_holes(sub8: np.ndarray, max_px: int, tube_width_px: float | None = None) -> None:
     """Fill holes up to ``max_px`` in place: a specular highlight on the body can match the
     background (a catheter's silhouette has none, except a loop of a curled body, which is
     large). Holes are the background regions that do not reach the box's border: a flood fill
-    from a one-pixel frame around the box removes every region that does."""
+    from a one-pixel frame around the box removes every region that does. With the tube's
+    width, a longer hole no wider than the tube (its largest inscribed disc at most half a
+    tube width across, area up to 4 ``max_px``) is filled too: a stretch of a light body in
+    front of a backdrop as dark as itself, inside the tube's outline (a loop's inside is as
+    wide as the loop)."""
     inv = cv2.copyMakeBorder(cv2.bitwise_not(sub8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=255)
     cv2.floodFill(inv, None, (0, 0), 0, flags=4)
     holes = inv[1:-1, 1:-1]
@@ -402,7 +430,16 @@ def _fill_holes(sub8: np.ndarray, max_px: int) -> None:
         hx, hy, hw, hh = cv2.boundingRect(holes)
         hbox = holes[hy : hy + hh, hx : hx + hw]
         nh, hl = cv2.connectedComponents(hbox, connectivity=4)
-        small = np.flatnonzero(_label_areas(hl, nh)[1:] <= max_px) + 1
+        areas = _label_areas(hl, nh)
+        fill = areas <= max_px
+        if tube_width_px is not None and np.any((areas > max_px) & (areas <= 4 * max_px)):
+            from scipy import ndimage
+
+            dist = cv2.distanceTransform(hbox, cv2.DIST_L2, 3)
+            widest = ndimage.maximum(dist, hl, np.arange(nh))
+            fill |= (areas <= 4 * max_px) & (np.asarray(widest) <= 0.5 * tube_width_px)
+        fill[0] = False
+        small = np.flatnonzero(fill)
         if small.size:
             lut = np.zeros(nh, dtype=np.uint8)
             lut[small] = 255

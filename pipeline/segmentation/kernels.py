@@ -101,3 +101,38 @@ def _label_areas(labels, n):
                 fg += 1
     out[0] = H * W - fg
     return out
+
+
+def block_means(img: np.ndarray, f: int, row_step: int = 1) -> np.ndarray:
+    """Means (float32) of the f x f blocks of a uint8 image, for every ``row_step``-th row of
+    blocks: ``cv2.resize(img[rows], ..., INTER_AREA)`` of those rows without its rounding
+    (the reference in the tests), a third of its time."""
+    a = np.ascontiguousarray(img)
+    if a.dtype != np.uint8 or a.ndim != 2:
+        raise ValueError(f"block_means: a uint8 H x W image, got {a.dtype} {a.shape}")
+    return _block_means(a, int(f), int(row_step))
+
+
+@njit(cache=True)
+def _block_means(img, f, step):
+    """Sum each block row's f rows into a row of column sums (uint32), then the columns in
+    groups of f: two passes over the bytes that are read, none over the others."""
+    H, W = img.shape
+    Hc, Wc = H // f, W // f
+    n = (Hc + step - 1) // step
+    out = np.empty((n, Wc), np.float32)
+    acc = np.empty(Wc * f, np.uint32)
+    inv = np.float32(1.0 / (f * f))
+    for i in range(n):
+        r0 = i * step * f
+        for x in range(Wc * f):
+            acc[x] = 0
+        for r in range(r0, r0 + f):
+            for x in range(Wc * f):
+                acc[x] += img[r, x]
+        for j in range(Wc):
+            s = np.uint32(0)
+            for k in range(j * f, j * f + f):
+                s += acc[k]
+            out[i, j] = np.float32(s) * inv
+    return out

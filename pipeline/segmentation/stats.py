@@ -15,7 +15,8 @@ median); the block-mean sigma is measured alike on the bands' f x f block means,
 correlated noise (JPEG blocks, debayering) is measured, not assumed white.
 
 The sample bands: every ``stats_band_step``-th row of f x f blocks, across the full image
-(~1/8 of its rows at the defaults: ~0.6 ms a 1936 x 1216 image). They do not depend on the
+(~1/8 of its rows at the defaults), and for the per-pixel noise two rows of each, every fourth
+column. They do not depend on the
 region of interest, so a frame segmented in an ROI sees exactly the thresholds that the full
 frame would.
 """
@@ -27,6 +28,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from pipeline.segmentation.kernels import block_means
 
 MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): a Gaussian's sigma from its MAD
 QUANT = 8.0  # residuals are histogrammed in 1/8 DN bins for their median and MAD
@@ -56,7 +59,7 @@ def mono(a: np.ndarray) -> np.ndarray:
     return a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
 
 
-def robust_location_sigma(x: np.ndarray) -> tuple[float, float]:
+def robust_location_sigma(x: np.ndarray, trimmed: bool = True) -> tuple[float, float]:
     """(median, sigma) of a sample with outliers (the catheter, a shadow).
 
     The median from a histogram in 1/8 DN bins (one pass instead of a sort). Sigma: the MAD
@@ -77,6 +80,8 @@ def robust_location_sigma(x: np.ndarray) -> tuple[float, float]:
     dev = np.bincount(np.abs(q - round(med * QUANT)))
     mad = int(np.searchsorted(np.cumsum(dev), half)) / QUANT
     s = max(MAD_TO_SIGMA * mad, 0.5)
+    if not trimmed:  # the MAD alone (a scale for outlier rejection)
+        return med, s
     r = xf - np.float32(med)
     r2 = r * r
     for _ in range(3):
@@ -109,10 +114,10 @@ class FrameStats:
         return self.sigma_block_dn * self.factor / max(self.sigma_dn, 1e-6)
 
 
-def _bands(a: np.ndarray, f: int, step: int) -> np.ndarray:
-    Hc, Wc = a.shape[0] // f, a.shape[1] // f
-    rows = [a[r * f : (r + 1) * f, : Wc * f] for r in range(0, Hc, step)]
-    return np.concatenate(rows, axis=0)
+def _pixel_rows(H: int, f: int, step: int) -> np.ndarray:
+    """The rows of the per-pixel noise sample: two rows (0 and 2) of each sampled block row."""
+    r0 = np.arange(0, H // f, step) * f
+    return (r0[:, None] + np.array([0, min(2, f - 1)])).ravel()
 
 
 def frame_stats(
@@ -125,36 +130,37 @@ def frame_stats(
     max_offset_dn: float,
 ) -> FrameStats:
     """Gain, offset and noise of a grey uint8 image against its background, given as the
-    background's sample bands (:func:`background_bands`: pixels and block means)."""
+    background's samples (:func:`background_bands`: pixels and block means)."""
     f = int(factor)
     bb, cb = bg_bands
-    bi = _bands(img, f, step).astype(np.float32)
-    ci = cv2.resize(bi, (cb.shape[1], cb.shape[0]), interpolation=cv2.INTER_AREA)
+    ci = block_means(img, f, step)
     a, b = 1.0, 0.0
     if fit_gain:
-        a, b = _robust_gain(ci.ravel(), cb.ravel())
+        # every other block (~9 k) is plenty for two parameters
+        a, b = _robust_gain(ci[:, ::2].ravel(), cb[:, ::2].ravel())
         if not (1 / max_gain_change <= a <= max_gain_change and abs(b) <= max_offset_dn):
             a, b, fit_gain = 1.0, 0.0, False
     _, s_block = robust_location_sigma(ci - (a * cb + b))
-    # per pixel: every other row and fourth column of the bands (~37 k pixels) suffice
-    _, s_px = robust_location_sigma(bi[::2, ::4] - (a * bb[::2, ::4] + b))
+    # per pixel: two rows of each sampled block row, every fourth column (~37 k pixels)
+    bi = img[_pixel_rows(img.shape[0], f, step), ::4].astype(np.float32)
+    _, s_px = robust_location_sigma(bi - (a * bb + b))
     return FrameStats(a, b, fit_gain, s_px, s_block, f)
 
 
 def background_bands(bg: np.ndarray, factor: int, step: int) -> tuple[np.ndarray, np.ndarray]:
-    """The sample bands of a grey background (float32 pixels, block means), made once."""
-    bb = _bands(bg, factor, step).astype(np.float32)
-    size = (bb.shape[1] // factor, bb.shape[0] // factor)
-    return bb, cv2.resize(bb, size, interpolation=cv2.INTER_AREA)
+    """The samples of a grey background that :func:`frame_stats` compares (float32 pixels,
+    block means), made once per background."""
+    bb = bg[_pixel_rows(bg.shape[0], factor, step), ::4].astype(np.float32)
+    return bb, block_means(bg, factor, step)
 
 
 def _robust_gain(y: np.ndarray, x: np.ndarray) -> tuple[float, float]:
-    """``y ~ a x + b`` on the inliers (within 3 sigma + 1/2 DN of the last fit), four rounds
+    """``y ~ a x + b`` on the inliers (within 3 MAD-sigma + 1/2 DN of the last fit), four rounds
     from a = 1, b = 0. A backdrop with no spread in x (a flat test image) fits b alone."""
     a, b = 1.0, 0.0
     for _ in range(4):
         r = y - (a * x + b)
-        med, s = robust_location_sigma(r)
+        med, s = robust_location_sigma(r, trimmed=False)
         inl = np.abs(r - med) <= 3.0 * s + 0.5
         if inl.sum() < 16:
             break
