@@ -425,13 +425,13 @@ class CoilEdge:
     For ``camera``, the part of the image on the far side of the line through the projection
     of ``world_point_m`` (perpendicular to ``direction``: ``"up"`` hides the rows above it) is
     covered, with a soft edge (the coil is close to the lens, out of focus: ``blur_px``). It is
-    in the background images too. The default hides the side camera's view above z = 28 mm,
-    where the tip goes at the largest bends of the sequence.
+    in the background images too. The default hides the side camera's view above z ~ 22 mm,
+    where the magnet goes in the second half of the sequence (the tip rises to 26.7 mm).
     """
 
     name: ClassVar[str] = "coil-edge"
     camera: str = "side"
-    world_point_m: tuple[float, float, float] = (0.02, 0.0, 0.028)
+    world_point_m: tuple[float, float, float] = (0.02, 0.0, 0.022)
     direction: str = "up"
     blur_px: float = 4.0
     albedo: float = 40.0

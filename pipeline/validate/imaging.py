@@ -74,7 +74,10 @@ CONDITIONS: dict[str, tuple[tuple, str]] = {
     ),
     "motion-blur": ((im.EmvaCamera(), im.MotionBlur()), "20 ms exposure, 8 sub-frame renders"),
     "sheath": ((im.EmvaCamera(), im.Sheath()), "an inserter sheath hides the first 5 mm"),
-    "coil-edge": ((im.EmvaCamera(), im.CoilEdge()), "a coil hides the side view above 28 mm"),
+    "coil-edge": (
+        (im.EmvaCamera(), im.CoilEdge()),
+        "a coil hides the side view above ~22 mm (the magnet, late)",
+    ),
     "tool": ((im.EmvaCamera(), im.Tool()), "a 2 mm tool crosses the top view"),
     "calibration-error": (
         (im.EmvaCamera(), im.CalibrationError()),

@@ -59,6 +59,9 @@ def test_recordings_hold_their_conditions(protocol):
     vis = np.load(out / "recordings" / "sheath" / "truth.npz")["visible_fraction"]
     assert vis.shape == (FRAMES, 2) and np.all(vis < 1.0)
     assert doc["conditions"]["sheath"]["frames_in_view"] == 0
+    # the coil hides the side view of the raised magnet late in the sweep, never the top view
+    coil = np.load(out / "recordings" / "coil-edge" / "truth.npz")["visible_fraction"]
+    assert np.all(coil[:, 0] == 1.0) and coil[-1, 1] < 1.0 and coil[0, 1] == 1.0
 
 
 def test_calibration_bound_is_reported(protocol):
