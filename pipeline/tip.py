@@ -24,8 +24,9 @@ this module fits the magnet directly to them:
   are re-selected every iteration with a gate (40, 15, 5, 3 px) narrowed once the pose has
   settled, which captures starts ~3 mm off and then drops the body's outline.
 * At the last gate each camera's points are weighted by the inverse of their own residual
-  variance times the residuals' correlation time along the outline (iteratively reweighted,
-  twice): a camera whose outline disagrees with the other's pulls the shape less.
+  variance times the residuals' correlation time along the outline (iteratively reweighted
+  in its first two iterations, then held so that the steps converge): a camera whose outline
+  disagrees with the other's pulls the shape less.
 * The fit is refused (``ValueError``) when a silhouette does not show the magnet or the
   fitted outline misfits it by more than 0.6 px RMS (a pose stuck on the wrong outline) or
   1.5 times the outline's noise measured in that frame, whichever is larger (the residuals'
@@ -360,7 +361,6 @@ def refine_tip(
     last: dict[str, np.ndarray] = {}
     lin: dict[str, tuple[np.ndarray, ...]] = {}  # J rows, normals, order, points
     weight = dict.fromkeys(names, 1.0)  # per camera: 1 / (its points' variance x tau)
-    reweighted = 0
     g, at_gate = 0, 0  # current gate and iterations spent at it
     for it in range(1, iterations + 1):  # noqa: B007 (the count is reported)
         gate = gate_px[g]
@@ -423,6 +423,11 @@ def refine_tip(
             Jn = -np.einsum("nk,nkj->nj", nrm, dq)
             # the points' order along the outline (hull edges by angle, position on the edge)
             lin[n] = (Jn, nrm, np.argsort(edge + s_e, kind="stable"), P[keep])
+            if reweight and g == len(gate_px) - 1 and at_gate < 2:
+                # at the last gate the points are the magnet's: weigh each camera by its own
+                # misfit (iteratively reweighted least squares), so that a camera whose
+                # outline disagrees with the other's (a calibration error) pulls less
+                weight[n] = 1.0 / _point_variance(d[lin[n][2]])
             sw = np.sqrt(weight[n])
             rows.append(sw * Jn)
             rhs.append(sw * d)
@@ -441,18 +446,7 @@ def refine_tip(
         step_m = max(np.linalg.norm(delta[:3]), np.linalg.norm(delta[3:]) * length)
         at_gate += 1
         if g == len(gate_px) - 1:
-            # at the last gate the points are the magnet's: weigh each camera by its own
-            # misfit (iteratively reweighted least squares), so that a camera whose outline
-            # disagrees with the other's (a calibration error) pulls the shape less; twice
-            # (two weights settle at once), then held so that the steps converge
-            settled = True
-            if reweight and reweighted < 2:
-                new = {n: 1.0 / _point_variance(last[n][lin[n][2]]) for n in names}
-                # the first sets the scale; a change of the cameras' ratio over 10 % re-solves
-                ratio = [new[n] / weight[n] for n in names]
-                settled = reweighted > 0 and max(ratio) / min(ratio) < 1.1
-                weight, reweighted = new, reweighted + 1
-            if settled and step_m < 2e-6:
+            if step_m < 2e-6:
                 converged = True
                 break
         # a wide gate holds until the pose has settled (the start may be millimetres off):
@@ -464,10 +458,11 @@ def refine_tip(
     # per camera: the outline's noise in this frame (scatter about its running mean along the
     # outline), the image shift that best explains its residuals (the views' disagreement)
     # and the misfit left once it is removed (the shape's own)
-    noise, shift_px, shape_rms = {}, {}, {}
+    noise, shift_px, shape_rms, tau = {}, {}, {}, {}
     for n in names:
         Jn, nrm, order, _ = lin[n]
         noise[n] = local_scatter(last[n][order], _NOISE_WINDOW)
+        tau[n] = correlation_time(last[n][order])
         # the share of the residuals that a small similarity of this view's image explains
         # (a shift, scale and turn about the magnet's image: what a calibration error does to
         # it; a motion along a direction few normals see is not resolved and does not count)
@@ -495,7 +490,8 @@ def refine_tip(
             f"other views' (> {max_disagreement_px:g} px)"
         )
     counts = {n: int(last[n].size) for n in names}
-    cov5 = _covariance(lin, last, names, cameras, t, length)
+    wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
+    cov5 = _covariance(lin, wts, names, cameras, t, length)
     # views that disagree beyond what the outline's noise explains (a calibration error): the
     # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
     # its axis and length too, which can move the tip by several times what the error does to
@@ -503,10 +499,7 @@ def refine_tip(
     # by that view's similarity), triangulated with equal weights per camera, as the
     # perfect method of issue 13 (item 6) does with the true images
     significant = [
-        shift_px[n]
-        > _DISAGREE_SIGMAS
-        * noise[n]
-        * np.sqrt(4.0 * correlation_time(last[n][lin[n][2]]) / max(last[n].size, 1))
+        shift_px[n] > _DISAGREE_SIGMAS * noise[n] * np.sqrt(4.0 * tau[n] / max(last[n].size, 1))
         for n in names
     ]
     tip_world = t.copy()
@@ -596,7 +589,7 @@ def _point_variance(r_ordered: np.ndarray) -> float:
     return max(var, 1e-4) * correlation_time(r_ordered)
 
 
-def _covariance(lin, last, names, cameras, tip_world, length) -> np.ndarray:
+def _covariance(lin, wts, names, cameras, tip_world, length) -> np.ndarray:
     """Covariance (5, 5) of the pose [t (m), tilts] from the last Gauss-Newton system.
 
     Each camera's points are weighted by the inverse of their variance times their correlation
@@ -607,10 +600,8 @@ def _covariance(lin, last, names, cameras, tip_world, length) -> np.ndarray:
     ``G_c dp`` px, each residual by ``-n_i . G_c dp``, and the pose by ``H^-1 J_c^T W_c N_c G_c
     dp``."""
     H = np.zeros((5, 5))
-    wts = {}
     for n in names:
-        Jn, _, order, _ = lin[n]
-        wts[n] = 1.0 / _point_variance(last[n][order])
+        Jn = lin[n][0]
         H += wts[n] * (Jn.T @ Jn)
     # tilt columns scaled to metres at the magnet's length, as in the solve
     D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
