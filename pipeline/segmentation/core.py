@@ -275,15 +275,16 @@ def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float) -> np.nda
     below half of the body next to it; two stretches of catheter (body on body, body and
     magnet) do not. Elsewhere (a tube alone) the contrast may vary along the body as the
     backdrop behind a light catheter does: only the local half-contrast edge applies there."""
-    dist = cv2.distanceTransform(raw, cv2.DIST_L2, 3)
-    wide = cv2.compare(dist, 0.65 * tube_width_px, cv2.CMP_GT)
-    if not cv2.countNonZero(wide):
+    # all on the blocks (a sixteenth of the pixels): the foreground's inscribed radius, the
+    # zone within R of where it is wide, and the block means' peak within R
+    size, size_c = (raw.shape[1], raw.shape[0]), (dc_box.shape[1], dc_box.shape[0])
+    raw_c = cv2.compare(cv2.resize(raw, size_c, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
+    dist = cv2.distanceTransform(raw_c, cv2.DIST_L2, 3)
+    wide_c = cv2.compare(dist, 0.65 * tube_width_px / f, cv2.CMP_GT)
+    if not cv2.countNonZero(wide_c):
         return None
-    # within R of a wide pixel, and the block means' peak within R: both on the blocks
-    size = (raw.shape[1], raw.shape[0])
     rc = -(-R // f)
     ker = np.ones((2 * rc + 1, 2 * rc + 1), np.uint8)
-    wide_c = cv2.resize(wide, (dc_box.shape[1], dc_box.shape[0]), interpolation=cv2.INTER_AREA)
     zone = cv2.resize(cv2.dilate(wide_c, ker), size, interpolation=cv2.INTER_NEAREST)
     pc = cv2.dilate(cv2.blur(dc_box, (3, 3)), ker)
     pc = cv2.resize(pc, size, interpolation=cv2.INTER_NEAREST)
@@ -400,6 +401,15 @@ def _close_tube(sub8: np.ndarray, fillable: np.ndarray, r: float) -> None:
     at all (``fillable``) and the notch is of a tube's size, in place. The body is a tube: a stretch of a light catheter in
     front of a backdrop nearly as bright cuts a notch into its outline, below the sharp
     threshold but still above the noise of a smoothed difference."""
+    # first on 4 x 4 blocks: most silhouettes have no notch of a tube's size (their
+    # closing adds only the rounded corners), and then nothing at full resolution is needed
+    f = 4
+    size_c = (-(-sub8.shape[1] // f), -(-sub8.shape[0] // f))
+    mc = cv2.compare(cv2.resize(sub8, size_c, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
+    dc_ = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mc), cv2.DIST_L2, 3), r / f, cv2.CMP_LE)
+    cc_ = cv2.compare(cv2.distanceTransform(dc_, cv2.DIST_L2, 3), r / f, cv2.CMP_GT)
+    if cv2.countNonZero(cv2.bitwise_and(cc_, cv2.bitwise_not(mc))) < 0.25 * (2 * r / f) ** 2:
+        return
     dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(sub8), cv2.DIST_L2, 3), r, cv2.CMP_LE)
     closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), r, cv2.CMP_GT)
     gap = cv2.bitwise_and(cv2.bitwise_and(closed, fillable), cv2.bitwise_not(sub8))
