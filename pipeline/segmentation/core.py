@@ -210,13 +210,17 @@ def segment_one(
             cv2.bitwise_and(raw, cv2.bitwise_not(shadow), dst=raw)
     fillable = None
     if prior is not None and cfg.tube_close_fraction > 0:
-        # what a concavity of the silhouette may be filled with (_select): pixels that differ
-        # from the background in a difference smoothed over ~2 px, above k_weak of its noise
-        s2 = 2.0
-        k2 = 2 * math.ceil(3 * s2) + 1
-        d2 = cv2.GaussianBlur(d, (k2, k2), s2, borderType=cv2.BORDER_REPLICATE)
-        s2n = sigma * min(1.0, gaussian_noise_gain(s2) * max(st.correlation, 1.0))
-        fillable = cv2.compare(d2, float(max(cfg.k_weak * s2n, cfg.min_weak_dn)), cv2.CMP_GT)
+
+        def fillable() -> np.ndarray:
+            """What a concavity of the silhouette may be filled with (_close_tube): pixels
+            that differ from the background in a difference smoothed over ~2 px, above k_weak
+            of its noise (made only for a silhouette with a notch)."""
+            s2 = 2.0
+            k2 = 2 * math.ceil(3 * s2) + 1
+            d2 = cv2.GaussianBlur(d, (k2, k2), s2, borderType=cv2.BORDER_REPLICATE)
+            s2n = sigma * min(1.0, gaussian_noise_gain(s2) * max(st.correlation, 1.0))
+            return cv2.compare(d2, float(max(cfg.k_weak * s2n, cfg.min_weak_dn)), cv2.CMP_GT)
+
     mask = np.zeros((H, W), dtype=bool)
     kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d, fillable)
     mask[y0:y1, x0:x1] = kept > 0
@@ -395,29 +399,26 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     return sub8, q
 
 
-def _close_tube(sub8: np.ndarray, fillable: np.ndarray, r: float) -> None:
-    """Fill the silhouette's concavities narrower than ``2 r`` (a Euclidean closing by a disc
-    of radius r, from two distance transforms) where the image differs from the background
-    at all (``fillable``) and the notch is of a tube's size, in place. The body is a tube: a stretch of a light catheter in
-    front of a backdrop nearly as bright cuts a notch into its outline, below the sharp
-    threshold but still above the noise of a smoothed difference."""
-    # first on 4 x 4 blocks: most silhouettes have no notch of a tube's size (their
-    # closing adds only the rounded corners), and then nothing at full resolution is needed
-    f = 4
-    size_c = (-(-sub8.shape[1] // f), -(-sub8.shape[0] // f))
-    mc = cv2.compare(cv2.resize(sub8, size_c, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
-    dc_ = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mc), cv2.DIST_L2, 3), r / f, cv2.CMP_LE)
-    cc_ = cv2.compare(cv2.distanceTransform(dc_, cv2.DIST_L2, 3), r / f, cv2.CMP_GT)
-    if cv2.countNonZero(cv2.bitwise_and(cc_, cv2.bitwise_not(mc))) < 0.25 * (2 * r / f) ** 2:
+def _close_tube(sub8: np.ndarray, fillable, r: float) -> None:
+    """Fill the silhouette's notches of a tube's size, in place: its concavities narrower
+    than ``2 r`` (a Euclidean closing by a disc of radius r, from two distance transforms, on
+    the mask at half resolution: a quarter of the pixels) where the image differs from the
+    background at all (``fillable()``, full resolution), if at least half a tube width
+    squared in area. The body is a tube: a stretch of a light catheter in front of a backdrop
+    nearly as bright cuts a notch into its outline, below the sharp threshold but still above
+    the noise of a smoothed difference. The closing also rounds every concave corner (where
+    the body meets the wider magnet: ~20 px each), which the area keeps out: the outline fits
+    of the tip need those corners sharp."""
+    size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
+    mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
+    rh = 0.5 * r
+    dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mh), cv2.DIST_L2, 3), rh, cv2.CMP_LE)
+    closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
+    gap_h = cv2.bitwise_and(closed, cv2.bitwise_not(mh))
+    if cv2.countNonZero(gap_h) < 0.125 * (2 * r) ** 2:  # in half-resolution pixels
         return
-    dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(sub8), cv2.DIST_L2, 3), r, cv2.CMP_LE)
-    closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), r, cv2.CMP_GT)
-    gap = cv2.bitwise_and(cv2.bitwise_and(closed, fillable), cv2.bitwise_not(sub8))
-    if not cv2.countNonZero(gap):
-        return
-    # only a notch of a tube's size (area at least half a tube width squared): the closing
-    # also rounds every concave corner (where the body meets the wider magnet: ~20 px each),
-    # which the outline fits of the tip must keep sharp
+    gap = cv2.resize(gap_h, (sub8.shape[1], sub8.shape[0]), interpolation=cv2.INTER_NEAREST)
+    gap = cv2.bitwise_and(cv2.bitwise_and(gap, fillable()), cv2.bitwise_not(sub8))
     n, labels = cv2.connectedComponentsWithAlgorithm(gap, 8, cv2.CV_32S, cv2.CCL_BBDT)
     areas = _label_areas(labels, n)
     for k in np.flatnonzero(areas[1:] >= 0.5 * (2 * r) ** 2) + 1:
