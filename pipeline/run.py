@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import Config
-from pipeline.estimators import build_estimators
-from pipeline.fitting import JointMovingAverage
+from pipeline.estimators import build_estimators, smoothed_fits
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.runlog import log_estimates, log_run_start
 from pipeline.recording import open_recording
@@ -90,7 +89,7 @@ def estimate_sequence(
         log.log(t0, "warning", message)
         notes.append(message)
 
-    fits = _smooth(vision, config, rec.T_world_base)
+    fits = smoothed_fits(vision, config, rec.T_world_base)
     model_in = [_model_input(v) for v in vision]
     has_field = [bool(np.all(np.isfinite(m.field_world_T))) for m in model_in]
     learnt: dict = {}
@@ -166,15 +165,6 @@ def _estimate_frame(
         quality_reason=v.quality_reason,
         tips_cov_world_m2=covs,
     )
-
-
-def _smooth(vision: Sequence[VisionOutput], config: Config, T_world_base) -> list[LinkFit | None]:
-    """Moving average of the fitted joints across frames (causal or centred, FittingConfig)."""
-    fits = [v.fit if v.status == "ok" else None for v in vision]
-    f = config.fitting
-    if f.moving_average <= 1:
-        return fits
-    return JointMovingAverage(f.moving_average, f.moving_average_mode, T_world_base).filter(fits)
 
 
 def default_logger(out: Path, config: Config) -> Logger:

@@ -49,6 +49,7 @@ def _simulate(scenario: str, out: Path, frames: int, seed: int) -> Path:
         [
             *("simulate", scenario, "--out", str(out), "--frames", str(frames)),
             *("--seed", str(seed), "--workers", "1", "--quiet"),
+            *("--format", "png"),  # the corrupt-image case breaks a PNG file
         ],
     )
     assert res.exit_code == 0, (res.output, res.exception)
