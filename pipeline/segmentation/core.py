@@ -375,10 +375,12 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     sub8 = cv2.compare(labels, keep[0], cv2.CMP_EQ)  # a compare each: cheaper than a LUT
     for k in keep[1:]:
         cv2.bitwise_or(sub8, cv2.compare(labels, k, cv2.CMP_EQ), dst=sub8)
-    if fillable is not None:
-        _close_tube(sub8, fillable, cfg.tube_close_fraction * prior.tube_width_px)
     if cfg.fill_holes_px > 0:
         _fill_holes(sub8, cfg.fill_holes_px, None if prior is None else prior.tube_width_px)
+    if fillable is not None:  # after the holes: a highlight's hole is no notch
+        r_close = cfg.tube_close_fraction * prior.tube_width_px
+        if _close_tube(sub8, fillable, r_close) and cfg.fill_holes_px > 0:
+            _fill_holes(sub8, cfg.fill_holes_px, prior.tube_width_px)  # what the notch enclosed
     kept, (bx, by, bw, bh) = _count_box(sub8)
     q["_kept_px"] = kept
     share = min(1.0, kept / max(n_fg, 1))
@@ -399,7 +401,7 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     return sub8, q
 
 
-def _close_tube(sub8: np.ndarray, fillable, r: float) -> None:
+def _close_tube(sub8: np.ndarray, fillable, r: float) -> bool:
     """Fill the silhouette's notches of a tube's size, in place: its concavities narrower
     than ``2 r`` (a Euclidean closing by a disc of radius r, from two distance transforms, on
     the mask at half resolution: a quarter of the pixels) where the image differs from the
@@ -408,21 +410,31 @@ def _close_tube(sub8: np.ndarray, fillable, r: float) -> None:
     nearly as bright cuts a notch into its outline, below the sharp threshold but still above
     the noise of a smoothed difference. The closing also rounds every concave corner (where
     the body meets the wider magnet: ~20 px each), which the area keeps out: the outline fits
-    of the tip need those corners sharp."""
+    of the tip need those corners sharp. Returns whether a notch was filled."""
     size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
     mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
     rh = 0.5 * r
     dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mh), cv2.DIST_L2, 3), rh, cv2.CMP_LE)
     closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
     gap_h = cv2.bitwise_and(closed, cv2.bitwise_not(mh))
-    if cv2.countNonZero(gap_h) < 0.125 * (2 * r) ** 2:  # in half-resolution pixels
-        return
+    least_h = 0.125 * (2 * r) ** 2  # the least area, in half-resolution pixels
+    if cv2.countNonZero(gap_h) < least_h:
+        return False
+    nh, lh = cv2.connectedComponentsWithAlgorithm(gap_h, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    big = np.flatnonzero(_label_areas(lh, nh)[1:] >= least_h) + 1
+    if not big.size:
+        return False
+    gap_h = cv2.compare(lh, int(big[0]), cv2.CMP_EQ)
+    for k in big[1:]:
+        cv2.bitwise_or(gap_h, cv2.compare(lh, int(k), cv2.CMP_EQ), dst=gap_h)
     gap = cv2.resize(gap_h, (sub8.shape[1], sub8.shape[0]), interpolation=cv2.INTER_NEAREST)
     gap = cv2.bitwise_and(cv2.bitwise_and(gap, fillable()), cv2.bitwise_not(sub8))
     n, labels = cv2.connectedComponentsWithAlgorithm(gap, 8, cv2.CV_32S, cv2.CCL_BBDT)
     areas = _label_areas(labels, n)
-    for k in np.flatnonzero(areas[1:] >= 0.5 * (2 * r) ** 2) + 1:
+    notches = np.flatnonzero(areas[1:] >= 0.5 * (2 * r) ** 2) + 1
+    for k in notches:
         cv2.bitwise_or(sub8, cv2.compare(labels, int(k), cv2.CMP_EQ), dst=sub8)
+    return bool(notches.size)
 
 
 def _fill_holes(sub8: np.ndarray, max_px: int, tube_width_px: float | None = None) -> None:
