@@ -12,7 +12,10 @@ tracked frame is checked against what is known independently of the fit:
   agree, leave a less certain frame.
 
 A failed check makes the frame ``suspect`` (observers reject it, a controller must not act on
-it); a refused refinement makes it ``degraded`` (usable, with inflated noise). The checks cost
+it). A refused refinement, a mask that holds more than the shape explains (a tool, a shadow)
+while the shape lies on it, or a base hidden along the insertion axis (a sheath: the visible
+body starts further along it and the lengths add up) make it ``degraded`` (usable, with
+inflated noise). The checks cost
 well under a millisecond: the centreline is projected at ~0.25 mm steps and the tube is drawn
 only in the masks' bounding boxes.
 """
@@ -60,18 +63,34 @@ def assess(
     (recordings that deliver clouds) only the length and the base are checked.
     """
     suspect: list[str] = []
+    degraded: list[str] = list(refinement_reasons)
     metrics: dict[str, float] = {}
     C = _centreline(fit)
     length = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+    T = np.asarray(T_world_base, dtype=np.float64)
+    offset = C[0] - T[:3, 3]
+    # a base hidden in a sheath or the inserter: the visible body starts further along the
+    # insertion axis (base +z), and what is hidden plus what is seen is the catheter's length
+    hidden = float(offset @ T[:3, 2])
+    across = float(np.linalg.norm(offset - hidden * T[:3, 2]))
+    tol_L = config.length_tol * catheter.length_m
     metrics["length_err_mm"] = (length - catheter.length_m) * 1e3
-    if abs(length - catheter.length_m) > config.length_tol * catheter.length_m:
-        suspect.append(
-            f"fitted length {length * 1e3:.1f} mm, the catheter is {catheter.length_m * 1e3:.1f} mm"
-        )
-    base_off = float(np.linalg.norm(C[0] - np.asarray(T_world_base)[:3, 3]))
-    metrics["base_err_mm"] = base_off * 1e3
-    if base_off > config.base_tol_m:
-        suspect.append(f"fitted base {base_off * 1e3:.2f} mm from the known base")
+    metrics["base_err_mm"] = float(np.linalg.norm(offset)) * 1e3
+    if (
+        hidden > config.base_tol_m
+        and across <= config.base_tol_m
+        and abs(length + hidden - catheter.length_m) <= tol_L
+    ):
+        metrics["base_hidden_mm"] = hidden * 1e3
+        degraded.append(f"the first {hidden * 1e3:.1f} mm hidden along the insertion axis")
+    else:
+        if abs(length - catheter.length_m) > tol_L:
+            suspect.append(
+                f"fitted length {length * 1e3:.1f} mm, "
+                f"the catheter is {catheter.length_m * 1e3:.1f} mm"
+            )
+        if np.linalg.norm(offset) > config.base_tol_m:
+            suspect.append(f"fitted base {np.linalg.norm(offset) * 1e3:.2f} mm from the known base")
     if masks and cameras:
         for name, mask in masks.items():
             on, unexplained = reprojection(C, catheter, cameras[name], mask, config.margin_px)
@@ -80,11 +99,13 @@ def assess(
             if on < config.min_on_mask:
                 suspect.append(f"{name}: {100 * (1 - on):.0f} % of the shape off the mask")
             if unexplained > config.max_unexplained:
-                suspect.append(f"{name}: {100 * unexplained:.0f} % of the mask unexplained")
+                # the shape lies on the mask, but the mask holds more (a tool, a shadow):
+                # less certain, not wrong; with the shape off the mask as well, suspect
+                degraded.append(f"{name}: {100 * unexplained:.0f} % of the mask unexplained")
     if suspect:
-        return Assessment("suspect", tuple(suspect) + tuple(refinement_reasons), metrics)
-    if refinement_reasons:
-        return Assessment("degraded", tuple(refinement_reasons), metrics)
+        return Assessment("suspect", tuple(suspect + degraded), metrics)
+    if degraded:
+        return Assessment("degraded", tuple(degraded), metrics)
     return Assessment("ok", (), metrics)
 
 

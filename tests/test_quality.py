@@ -67,8 +67,9 @@ def test_a_shape_beside_the_catheter_is_suspect(scene):
     assert "from the known base" in a.reason and "off the mask" in a.reason
 
 
-def test_a_mask_with_more_than_the_catheter_is_suspect(scene):
-    """A shadow or a second object segmented with the catheter: the shape does not explain it."""
+def test_a_mask_with_more_than_the_catheter_is_degraded(scene):
+    """A shadow or a tool segmented with the catheter: the shape lies on the mask but does not
+    explain all of it; the shape itself is consistent, so the frame is degraded, not suspect."""
     rec, C, masks = scene
     cam = next(iter(masks))
     m = masks[cam].copy()
@@ -76,7 +77,25 @@ def test_a_mask_with_more_than_the_catheter_is_suspect(scene):
     dy = int(0.4 * (ys.max() - ys.min())) + 40
     m[np.clip(ys + dy, 0, m.shape[0] - 1), xs] = True  # a copy of the silhouette, shifted
     a = _judge(rec, C, {**masks, cam: m})
-    assert a.quality == "suspect" and f"{cam}:" in a.reason and "unexplained" in a.reason
+    assert a.quality == "degraded" and f"{cam}:" in a.reason and "unexplained" in a.reason
+
+
+def test_a_base_hidden_in_a_sheath_is_degraded_not_suspect(scene):
+    """The visible body starts 5 mm along the insertion axis (a sheath over the base): the
+    base is off and the fitted length short by what is hidden, consistently."""
+    rec, C, masks = scene
+    C = np.asarray(C)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    seen = C[s >= 0.005]
+    hidden_masks = dict(masks)  # the sheath hides the first 5 mm in both views
+    a = _judge(rec, seen, hidden_masks)
+    assert a.quality == "degraded", a.reason
+    assert "hidden along the insertion axis" in a.reason
+    # hidden: the arc length to the first seen sample (straight there: the base is clamped)
+    assert a.metrics["base_hidden_mm"] == pytest.approx(1e3 * s[s >= 0.005][0], abs=0.05)
+    # the same offset across the insertion axis is no sheath: suspect
+    off = C + 0.005 * np.asarray(rec.T_world_base)[:3, 0]
+    assert _judge(rec, off, masks).quality == "suspect"
 
 
 def test_a_refused_refinement_degrades_an_otherwise_consistent_frame(scene):
