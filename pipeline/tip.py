@@ -23,6 +23,11 @@ this module fits the magnet directly to them:
   comes from the rim pixels' Jacobian (forward differences of ``Camera.project``). The points
   are re-selected every iteration with a gate (40, 15, 5, 3 px) narrowed once the pose has
   settled, which captures starts ~3 mm off and then drops the body's outline.
+* At the last gate each view's outline gets its own dilation (px, outward; a weak 0.5 px
+  prior): a segmentation's threshold moves every edge of a view alike by a tenth or two of a
+  pixel under noise, which would otherwise shift the cap and with it the tip along the axis
+  (and, under calibration error, the inconsistent widths would pull the depth). The tip's
+  covariance marginalises it.
 * At the last gate each camera's points are weighted by the inverse of their own residual
   variance times the residuals' correlation time along the outline (iteratively reweighted
   in its first two iterations, then held so that the steps converge): a camera whose outline
@@ -63,6 +68,8 @@ from pipeline.uncertainty import (
     pixel_calibration_jacobian,
 )
 
+_FIT_DILATION = True
+_DILATION_PRIOR_PX = 0.5
 _N_RIM = 48  # rim samples per cap: chord sagitta r (1 - cos(pi/48)) = 6.4 um for r = 3 mm
 # radius of the polygon whose mean distance to the circle is zero (inscribed polygons
 # under-estimate a circle by r (1 - cos) at the vertices' midpoints)
@@ -79,8 +86,11 @@ class TipRefinement:
     ``converged``: the last Gauss-Newton step was below 2 um (0.03 px) after the last gate.
     ``cov_world_m2`` (3, 3) m^2: the tip's covariance (module docstring). Per camera:
     ``noise_px`` the outline's noise in this frame, ``disagreement_px`` the RMS of the
-    residuals a rigid shift of that view explains (its disagreement with the other views, e.g.
-    from calibration error), ``misfit_px`` the RMS misfit left once that shift is removed.
+    residuals a small shift and turn of that view's image explains (its disagreement with the
+    other views, e.g. from calibration error), ``misfit_px`` the RMS misfit left once that is
+    removed (the dilation put back), ``dilation_px`` the outline's fitted outward offset;
+    ``triangulated``: the tip is triangulated from the views' own images of it (they
+    disagreed).
     """
 
     tip_world: np.ndarray
@@ -95,6 +105,7 @@ class TipRefinement:
     disagreement_px: Mapping[str, float] = field(default_factory=dict)
     misfit_px: Mapping[str, float] = field(default_factory=dict)
     triangulated: bool = False
+    dilation_px: Mapping[str, float] = field(default_factory=dict)
 
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
@@ -287,6 +298,7 @@ def refine_tip(
     max_disagreement_px: float = 3.0,
     reweight: bool = True,
     triangulate_disagreement: bool = True,
+    fit_dilation: bool = _FIT_DILATION,
     occluders_world: np.ndarray | None = None,
 ) -> TipRefinement:
     """Refine the tip (distal cap centre of the magnet) by fitting the magnet's outline.
@@ -300,7 +312,8 @@ def refine_tip(
     silhouette by more than ``max_rms_px`` RMS or 1.5 times its outline noise, whichever is
     larger, or one view's outline is shifted against the others' by more
     than ``max_disagreement_px`` RMS. ``reweight``: weigh each camera by its own residuals at
-    the last gate (module docstring). ``gate_settle_m``: a gate is narrowed once
+    the last gate (module docstring); ``fit_dilation``: fit each view's dilation;
+    ``triangulate_disagreement``: triangulate the tip when the views disagree. ``gate_settle_m``: a gate is narrowed once
     the Gauss-Newton step falls below it (or after 4 iterations at it).
     ``occluders_world``: centreline points (K, 3) m of body parts that may cross the magnet's
     image (e.g. the refined body of :mod:`pipeline.centreline`, up to ~a magnet radius before
@@ -361,6 +374,7 @@ def refine_tip(
     last: dict[str, np.ndarray] = {}
     lin: dict[str, tuple[np.ndarray, ...]] = {}  # J rows, normals, order, points
     weight = dict.fromkeys(names, 1.0)  # per camera: 1 / (its points' variance x tau)
+    dilation = dict.fromkeys(names, 0.0)  # per camera: the outline's outward offset, px
     g, at_gate = 0, 0  # current gate and iterations spent at it
     for it in range(1, iterations + 1):  # noqa: B007 (the count is reported)
         gate = gate_px[g]
@@ -422,6 +436,9 @@ def refine_tip(
             dq = (1.0 - s_e)[:, None, None] * Juv[ia] + s_e[:, None, None] * Juv[ib]
             Jn = -np.einsum("nk,nkj->nj", nrm, dq)
             # the points' order along the outline (hull edges by angle, position on the edge)
+            if fit_dilation and g == len(gate_px) - 1:
+                d = d - dilation[n]
+                last[n] = d
             lin[n] = (Jn, nrm, np.argsort(edge + s_e, kind="stable"), P[keep])
             if reweight and g == len(gate_px) - 1 and at_gate < 2:
                 # at the last gate the points are the magnet's: weigh each camera by its own
@@ -435,13 +452,35 @@ def refine_tip(
         f0 = np.concatenate(rhs)
         # tilt columns scaled to metres at the magnet's length for a balanced system
         D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
+        dil_on = fit_dilation and g == len(gate_px) - 1
+        if dil_on:
+            # each view's outline pushed outward by its own dilation (px): d -> d - delta_c
+            sizes = [len(rr) for rr in rhs]
+            E = np.zeros((J.shape[0], len(names)))
+            o = 0
+            for k, n in enumerate(names):
+                E[o : o + sizes[k], k] = -np.sqrt(weight[n])
+                o += sizes[k]
+            J = np.hstack([J, E])
+            D = np.concatenate([D, np.full(len(names), 1e4)])
         JD = J * D
+        A, rhs_ne = JD.T @ JD, -(JD.T @ f0)
+        if dil_on:
+            # a weak prior on the dilations (0.5 px): a view that sees the magnet nearly
+            # end-on cannot tell its dilation from its depth
+            for k, n in enumerate(names):
+                A[5 + k, 5 + k] += D[5 + k] ** 2 / _DILATION_PRIOR_PX**2
+                rhs_ne[5 + k] -= D[5 + k] * dilation[n] / _DILATION_PRIOR_PX**2
         try:  # normal equations of a 5-parameter problem (well conditioned after scaling)
-            delta = D * np.linalg.solve(JD.T @ JD, -(JD.T @ f0))
+            delta = D * np.linalg.solve(A, rhs_ne)
         except np.linalg.LinAlgError as exc:
             raise ValueError(
                 "refine_tip: the outline points do not determine the magnet's pose"
             ) from exc
+        if dil_on:
+            for k, n in enumerate(names):
+                dilation[n] += delta[5 + k]
+            delta = delta[:5]
         x = x + delta
         step_m = max(np.linalg.norm(delta[:3]), np.linalg.norm(delta[3:]) * length)
         at_gate += 1
@@ -463,12 +502,15 @@ def refine_tip(
         Jn, nrm, order, _ = lin[n]
         noise[n] = local_scatter(last[n][order], _NOISE_WINDOW)
         tau[n] = correlation_time(last[n][order])
-        # the share of the residuals that a small similarity of this view's image explains
-        # (a shift, scale and turn about the magnet's image: what a calibration error does to
-        # it; a motion along a direction few normals see is not resolved and does not count)
-        sb = _similarity_part(lin[n][3], nrm, last[n])
+        # the share of the residuals that a small shift and turn of this view's image explain
+        # (what a calibration error does to it; a motion along a direction few normals see
+        # is not resolved and does not count)
+        # (judged with the view's fitted dilation put back: a segmentation's threshold leaves
+        # a tenth or two of a pixel, the body's outline taken for the magnet's more)
+        raw = last[n] + dilation[n]
+        sb = _similarity_part(lin[n][3], nrm, raw)
         shift_px[n] = float(np.sqrt(np.mean(sb**2)))
-        shape_rms[n] = float(np.sqrt(np.mean((last[n] - sb) ** 2)))
+        shape_rms[n] = float(np.sqrt(np.mean((raw - sb) ** 2)))
     # crack points lie within half a pixel of the true edge (scatter ~0.25 px on a fitted
     # outline of a clean mask); a pose stuck on the body's or another part's outline leaves a
     # larger misfit (0.7-1.7 px from starts 2-4 mm off). The gate follows the outline's noise
@@ -491,7 +533,7 @@ def refine_tip(
         )
     counts = {n: int(last[n].size) for n in names}
     wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
-    cov5 = _covariance(lin, wts, names, cameras, t, length)
+    cov5 = _covariance(lin, wts, names, cameras, t, length, fit_dilation)
     # views that disagree beyond what the outline's noise explains (a calibration error): the
     # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
     # its axis and length too, which can move the tip by several times what the error does to
@@ -518,6 +560,7 @@ def refine_tip(
         disagreement_px=shift_px,
         misfit_px=shape_rms,
         triangulated=bool(triangulate_disagreement and any(significant)),
+        dilation_px=dict(dilation),
     )
 
 
@@ -567,17 +610,17 @@ _NOISE_WINDOW = 25
 
 
 def _similarity_part(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """The least-squares part of the residuals r (N,) px that a small similarity of the image
-    (shift b, scale s and turn a about the points' centroid c) explains: a point p moves by
-    b + s (p - c) + a perp(p - c), its residual by n . that. Only a shift where the normals
-    do not turn round the outline (points on one straight edge, whose distances to it a
-    scale and turn would reproduce exactly)."""
+    """The least-squares part of the residuals r (N,) px that a small shift b and turn a of
+    the image about the points' centroid c explain: a point p moves by b + a perp(p - c), its
+    residual by n . that. (No scale: it would take a dilation, i.e. the body's outline taken
+    for the magnet's, for a disagreement.) Only a shift where the normals do not turn round
+    the outline (points on one straight edge, whose distances a turn would reproduce)."""
     w = np.linalg.eigvalsh(nrm.T @ nrm / max(len(nrm), 1))
     if w[0] < 0.1:
         return nrm @ np.linalg.lstsq(nrm, r, rcond=None)[0]
     q = pts - pts.mean(axis=0)
     turn = nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1]
-    A = np.column_stack([nrm[:, 0], nrm[:, 1], np.einsum("ij,ij->i", nrm, q), turn])
+    A = np.column_stack([nrm[:, 0], nrm[:, 1], turn])
     return A @ np.linalg.lstsq(A, r, rcond=None)[0]
 
 
@@ -589,7 +632,7 @@ def _point_variance(r_ordered: np.ndarray) -> float:
     return max(var, 1e-4) * correlation_time(r_ordered)
 
 
-def _covariance(lin, wts, names, cameras, tip_world, length) -> np.ndarray:
+def _covariance(lin, wts, names, cameras, tip_world, length, dilation=False) -> np.ndarray:
     """Covariance (5, 5) of the pose [t (m), tilts] from the last Gauss-Newton system.
 
     Each camera's points are weighted by the inverse of their variance times their correlation
@@ -600,9 +643,11 @@ def _covariance(lin, wts, names, cameras, tip_world, length) -> np.ndarray:
     ``G_c dp`` px, each residual by ``-n_i . G_c dp``, and the pose by ``H^-1 J_c^T W_c N_c G_c
     dp``."""
     H = np.zeros((5, 5))
+    rows = {}
     for n in names:
-        Jn = lin[n][0]
-        H += wts[n] * (Jn.T @ Jn)
+        # a view's fitted dilation (a constant of its residuals) eliminated: its rows centred
+        rows[n] = lin[n][0] - lin[n][0].mean(axis=0) if dilation else lin[n][0]
+        H += wts[n] * (rows[n].T @ rows[n])
     # tilt columns scaled to metres at the magnet's length, as in the solve
     D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
     Hinv = D[:, None] * np.linalg.inv(D[:, None] * H * D[None, :]) * D[None, :]
@@ -611,7 +656,7 @@ def _covariance(lin, wts, names, cameras, tip_world, length) -> np.ndarray:
         Sigma = calibration_covariance(cameras[n])
         if Sigma is None:
             continue
-        Jn, nrm, _, _ = lin[n]
+        Jn, nrm = rows[n], lin[n][1]
         G = pixel_calibration_jacobian(cameras[n], tip_world)
         S = Hinv @ (wts[n] * (Jn.T @ nrm)) @ G  # (5, 10)
         cov += S @ Sigma @ S.T

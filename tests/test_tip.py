@@ -273,11 +273,9 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
     (pipeline/simulate/imaging.py CalibrationError): never refused, the disagreement of the
     views reported, and the tip where the perfect method would put it (the true tip's images
     triangulated with the nominal rig, pipeline/validate/imaging.py): RMS over eight draws
-    within 1.5x of the bound's error. Measured: 1.43x (the joint fit alone: 1.47x; the
-    reweighting moves the tip by ~3 % of the bound's error, either way; 5 of the 8 draws leave
-    a significant disagreement and are triangulated from each view's image of the tip). One
-    draw (seed 6) leaves the views consistent with a magnet 0.5 mm off (bound: 0.08 mm): the
-    joint fit absorbs it into the axis, no view shows a disagreement to act on.
+    within 1.5x of the bound's error. Measured: 1.13x (0.236 against 0.209 mm; without the
+    triangulation of disagreeing views 1.24x, without the views' dilations as well 1.47x; the
+    reweighting moves the tip by ~3 % of the bound's error, either way).
 
     With the calibration sigmas in the rig file the covariance covers the error: a
     calibration's 1-sigma error is ~0.1-0.2 mm here; without them the covariance holds only
@@ -321,7 +319,7 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
 
     print(f"ours {rms(ours) * 1e3:.3f} mm, bound {rms(bound) * 1e3:.3f} mm, NEES {nees_values}")
     assert rms(ours) <= 1.5 * rms(bound)
-    assert rms(to_bound) < 1.5 * rms(bound)
+    assert rms(to_bound) < 0.75 * rms(bound)
     # the views disagree significantly in most draws, and those tips are triangulated
     assert triangulated >= 4
     assert np.mean(nees_values) < 12.0  # 3 for the draws' distribution; 8 draws scatter
