@@ -268,13 +268,13 @@ def test_noise_estimate_matches_the_known_sigma(sigma):
     scene = np.where(tube, 60.0, bg)  # a dark catheter: an outlier to the median
     img = np.clip(np.rint(scene + rng.normal(0, sigma, bg.shape)), 0, 255).astype(np.uint8)
     st = frame_stats(img, background_bands(bg, 4, 8), 4, 8, True, 1.5, 40.0)
-    # rounding to 8 bit adds 1/12 DN^2 to the image (the background is rounded the same way,
-    # but its rounding is a fixed pattern the difference keeps: 1/12 again)
-    expect = math.sqrt(sigma**2 + 2 / 12)
-    # the MAD's relative standard error on ~37 k samples is ~0.6 %; 3 % leaves the 1/16 DN bins
+    # the image is the (8-bit) background plus noise, rounded: the residual is the rounded
+    # noise, of variance sigma^2 + 1/12 DN^2
+    expect = math.sqrt(sigma**2 + 1 / 12)
+    # the trimmed sigma's relative standard error on ~18 k samples is ~0.6 %: 3 % is 5 of it
     assert st.sigma_dn == pytest.approx(expect, rel=0.03)
-    # white noise: block means of 4 x 4 pixels have a quarter of it
-    assert st.sigma_block_dn == pytest.approx(math.sqrt(sigma**2 / 16 + 2 / 12 / 16), rel=0.06)
+    # white noise: block means of 4 x 4 pixels have a quarter of it (~18 k blocks)
+    assert st.sigma_block_dn == pytest.approx(expect / 4, rel=0.06)
     assert st.gain == pytest.approx(1.0, abs=0.01)
     # and segment() reports it per camera
     sil = segment({"c": img}, {"c": bg}, SegmentationConfig())

@@ -15,8 +15,8 @@ median); the block-mean sigma is measured alike on the bands' f x f block means,
 correlated noise (JPEG blocks, debayering) is measured, not assumed white.
 
 The sample bands: every ``stats_band_step``-th row of f x f blocks, across the full image
-(~1/8 of its rows at the defaults), and for the per-pixel noise two rows of each, every fourth
-column. They do not depend on the
+(~1/8 of its rows at the defaults), and for the per-pixel noise two rows of each, every eighth
+column (~18 k pixels: the trimmed sigma's relative standard error is ~0.6 %). They do not depend on the
 region of interest, so a frame segmented in an ROI sees exactly the thresholds that the full
 frame would.
 """
@@ -136,13 +136,13 @@ def frame_stats(
     ci = block_means(img, f, step)
     a, b = 1.0, 0.0
     if fit_gain:
-        # every other block (~9 k) is plenty for two parameters
-        a, b = _robust_gain(ci[:, ::2].ravel(), cb[:, ::2].ravel())
+        # every fourth block (~4.6 k) is plenty for two parameters
+        a, b = _robust_gain(ci[:, ::4].ravel(), cb[:, ::4].ravel())
         if not (1 / max_gain_change <= a <= max_gain_change and abs(b) <= max_offset_dn):
             a, b, fit_gain = 1.0, 0.0, False
     _, s_block = robust_location_sigma(ci - (a * cb + b))
-    # per pixel: two rows of each sampled block row, every fourth column (~37 k pixels)
-    bi = img[_pixel_rows(img.shape[0], f, step), ::4].astype(np.float32)
+    # per pixel: two rows of each sampled block row, every eighth column (~18 k pixels)
+    bi = img[_pixel_rows(img.shape[0], f, step), ::8].astype(np.float32)
     _, s_px = robust_location_sigma(bi - (a * bb + b))
     return FrameStats(a, b, fit_gain, s_px, s_block, f)
 
@@ -150,7 +150,7 @@ def frame_stats(
 def background_bands(bg: np.ndarray, factor: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     """The samples of a grey background that :func:`frame_stats` compares (float32 pixels,
     block means), made once per background."""
-    bb = bg[_pixel_rows(bg.shape[0], factor, step), ::4].astype(np.float32)
+    bb = bg[_pixel_rows(bg.shape[0], factor, step), ::8].astype(np.float32)
     return bb, block_means(bg, factor, step)
 
 
