@@ -85,11 +85,11 @@ def robust_location_sigma(x: np.ndarray, trimmed: bool = True) -> tuple[float, f
     r = xf - np.float32(med)
     r2 = r * r
     for _ in range(3):
-        keep = r2 <= np.float32(9.0 * s * s)
-        n = int(np.count_nonzero(keep))
+        keep = (r2 <= np.float32(9.0 * s * s)).astype(np.float32)
+        n = float(keep.sum())
         if n < 8:
             break
-        s_new = math.sqrt(float(r2[keep].sum(dtype=np.float64)) / n) / TRUNC_3SIGMA
+        s_new = math.sqrt(float(np.dot(r2, keep)) / n) / TRUNC_3SIGMA
         if s_new <= 0:
             return med, 0.0
         s = s_new
