@@ -23,11 +23,12 @@ this module fits the magnet directly to them:
   comes from the rim pixels' Jacobian (forward differences of ``Camera.project``). The points
   are re-selected every iteration with a gate (40, 15, 5, 3 px) narrowed once the pose has
   settled, which captures starts ~3 mm off and then drops the body's outline.
-* At the last gate each view's outline gets its own dilation (px, outward; a weak 0.5 px
-  prior): a segmentation's threshold moves every edge of a view alike by a tenth or two of a
-  pixel under noise, which would otherwise shift the cap and with it the tip along the axis
-  (and, under calibration error, the inconsistent widths would pull the depth). The tip's
-  covariance marginalises it.
+* Optionally (``fit_dilation``) each view's outline gets its own dilation at the last gate
+  (px, outward; a weak 0.5 px prior; the covariance marginalises it): a segmentation's
+  threshold moves every edge of a view alike. Off by default: on the imaging conditions of
+  ``cathtrack validate imaging`` (40 frames) it cost the clean frames 15 % of their precision
+  (RMS 0.006 -> 0.007 mm, the other rig 0.016 -> 0.021 mm) and gained the single-snapshot
+  background's noise 6 % (0.016 -> 0.015 mm).
 * At the last gate each camera's points are weighted by the inverse of their own residual
   variance times the residuals' correlation time along the outline (iteratively reweighted
   in its first two iterations, then held so that the steps converge): a camera whose outline
@@ -68,7 +69,7 @@ from pipeline.uncertainty import (
     pixel_calibration_jacobian,
 )
 
-_FIT_DILATION = True
+_FIT_DILATION = False
 _DILATION_PRIOR_PX = 0.5
 _N_RIM = 48  # rim samples per cap: chord sagitta r (1 - cos(pi/48)) = 6.4 um for r = 3 mm
 # radius of the polygon whose mean distance to the circle is zero (inscribed polygons
@@ -312,7 +313,7 @@ def refine_tip(
     silhouette by more than ``max_rms_px`` RMS or 1.5 times its outline noise, whichever is
     larger, or one view's outline is shifted against the others' by more
     than ``max_disagreement_px`` RMS. ``reweight``: weigh each camera by its own residuals at
-    the last gate (module docstring); ``fit_dilation``: fit each view's dilation;
+    the last gate (module docstring); ``fit_dilation``: fit each view's dilation (off);
     ``triangulate_disagreement``: triangulate the tip when the views disagree. ``gate_settle_m``: a gate is narrowed once
     the Gauss-Newton step falls below it (or after 4 iterations at it).
     ``occluders_world``: centreline points (K, 3) m of body parts that may cross the magnet's

@@ -273,9 +273,9 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
     (pipeline/simulate/imaging.py CalibrationError): never refused, the disagreement of the
     views reported, and the tip where the perfect method would put it (the true tip's images
     triangulated with the nominal rig, pipeline/validate/imaging.py): RMS over eight draws
-    within 1.5x of the bound's error. Measured: 1.13x (0.236 against 0.209 mm; without the
-    triangulation of disagreeing views 1.24x, without the views' dilations as well 1.47x; the
-    reweighting moves the tip by ~3 % of the bound's error, either way).
+    within 1.5x of the bound's error. Measured: 1.14x (0.238 against 0.209 mm; without the
+    triangulation of the 6 draws whose views disagree 1.24x; the reweighting moves the tip by
+    ~3 % of the bound's error, either way).
 
     With the calibration sigmas in the rig file the covariance covers the error: a
     calibration's 1-sigma error is ~0.1-0.2 mm here; without them the covariance holds only
