@@ -344,8 +344,8 @@ def test_the_catheters_shadow_is_not_the_catheter():
         plain = segment(images, bgs, SegmentationConfig(shadow_radius_tubes=0.0))
         for cam in r.cameras:
             t = truth[cam].astype(bool)
-            assert iou(sil.masks[cam], t) >= 0.97, (i, cam)
-            assert (sil.masks[cam] & ~t).sum() < 0.02 * t.sum(), (i, cam)
+            assert iou(sil.masks[cam], t) >= 0.99, (i, cam)
+            assert (sil.masks[cam] & ~t).sum() < 0.01 * t.sum(), (i, cam)
         # without the cut the shadow beside the body is kept (the top lamp casts it across)
         t = truth["top"].astype(bool)
         assert iou(plain.masks["top"], t) < 0.9 < iou(sil.masks["top"], t)

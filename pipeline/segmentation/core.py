@@ -207,7 +207,19 @@ def segment_one(
         peak = cv2.dilate(ds, np.ones((hk, hk), np.uint8))
         cv2.bitwise_and(raw, cv2.compare(cv2.multiply(ds, 2.0), peak, cv2.CMP_GE), dst=raw)
         if shadow is not None:
-            cv2.bitwise_and(raw, cv2.bitwise_not(shadow), dst=raw)
+            cut, zone = shadow
+            # and where a shadow lies beside the body, the edge between the two levels: the
+            # blurred step from the body to the shadow crosses half way between them, not at
+            # half the body's contrast (which lies ~0.7 sigma into the shadow). The level
+            # outside is the least difference within half_max_px, if below half the peak
+            # (else it is the body itself, or the magnet beside it)
+            floor = cv2.erode(ds, np.ones((hk, hk), np.uint8))
+            low = cv2.compare(cv2.multiply(floor, 2.0), peak, cv2.CMP_LE)
+            floor = cv2.bitwise_and(floor, floor, mask=low)  # 0 where it is not a shadow
+            off = cv2.compare(cv2.multiply(ds, 2.0), cv2.add(peak, floor), cv2.CMP_LT)
+            cv2.bitwise_and(
+                raw, cv2.bitwise_not(cv2.bitwise_or(cut, cv2.bitwise_and(zone, off))), dst=raw
+            )
     fillable = None
     if prior is not None and cfg.tube_close_fraction > 0:
 
@@ -270,8 +282,9 @@ def _prepared(background: np.ndarray, img_ndim: int, f: int, step: int, camera: 
     return out
 
 
-def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float) -> np.ndarray | None:
-    """What to cut off as a shadow (uint8 mask, or None): where the foreground is wider than
+def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float):
+    """What to cut off as a shadow and the zone it was looked for in (uint8 masks), or None:
+    where the foreground is wider than
     the tube (the largest inscribed disc above 0.65 tube widths across: the body and a shadow
     beside it; also the magnet, and the body crossing itself), what has less than half the
     contrast of the block means within R (a tube width and a bit). The shadow darkens the
@@ -293,7 +306,8 @@ def _shadow_cut(raw, ds, dc_box, f: int, R: int, tube_width_px: float) -> np.nda
     pc = cv2.dilate(cv2.blur(dc_box, (3, 3)), ker)
     pc = cv2.resize(pc, size, interpolation=cv2.INTER_NEAREST)
     faint = cv2.compare(cv2.multiply(ds, 2.0), pc, cv2.CMP_LT)
-    return cv2.bitwise_and(cv2.compare(zone, 0, cv2.CMP_GT), faint)
+    zone = cv2.compare(zone, 0, cv2.CMP_GT)
+    return cv2.bitwise_and(zone, faint), zone
 
 
 def _clip_box(roi: Box, W: int, H: int) -> Box:
