@@ -19,8 +19,12 @@ Background difference, with what each image says about itself and what we know b
   contrast (a blurred step crosses 50 % at the true edge): half of the largest difference within
   ``half_max_px``, and, with a tube prior, of the block means within ``shadow_radius_tubes``
   tube widths. A shadow beside the body darkens the backdrop by ~25 %, far less than half the
-  catheter's contrast, so it falls below half of the body's peak next to it; a shadow cut off
-  from the body is a component fainter than the body by more than ``min_contrast_of_main``.
+  catheter's contrast, so it falls below half of the body's peak next to it (where the
+  silhouette is wider than the tube), and there the body's edge is placed half way between the
+  body's and the shadow's levels; a shadow cut off from the body is a component fainter than
+  the body by more than ``min_contrast_of_main``. A light body's notch (a stretch in front of a
+  backdrop as bright as itself) is filled where the tube's closing and a smoothed difference
+  say it is body (``tube_close_fraction``).
 * Morphological opening (sensor specks) and closing (gaps along the body); components: the
   body is the largest component that reaches the base (with a prior, :func:`tube_prior`: the
   base pose projected into each camera, the tube's width at that depth), else the largest;
