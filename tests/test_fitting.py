@@ -303,10 +303,10 @@ def test_compiled_projection_matches_kdtree_reference(seed):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
-    # fit_links' local quadratic bins the points in one compiled pass; the bincount version
-    # (local_quadratic_reference) is its reference, equal to the bit, on a noisy bent tube whose arc
-    # lengths run past both ends of the knot range
+def test_compiled_local_quadratic_matches_numpy_reference(seed):
+    # fit_links' local quadratic fit, compiled, against the NumPy one (one weight matrix):
+    # the same fit to rounding on a noisy bent tube whose arc lengths run past both ends of
+    # the knot range
     from pipeline.fitting.centreline_fit import local_quadratic
     from pipeline.fitting.centreline_reference import local_quadratic_reference
 
@@ -317,14 +317,15 @@ def test_compiled_local_quadratic_bins_equal_numpy_reference(seed):
     lo, hi = 0.002 + 1e-3 * seed, 0.045
     for h in (0.003, 0.0015):
         ref = local_quadratic_reference(s_pts, P, lo, hi, 5e-4, h)
-        got = local_quadratic(s_pts, P, lo, hi, 5e-4, h, solve="numpy")
-        for a, b in zip(ref, got, strict=True):
-            np.testing.assert_array_equal(a, b)
-        # compiled through the solves: the same fit to rounding (sums in another order)
-        knots, C, D = local_quadratic(s_pts, P, lo, hi, 5e-4, h, solve="compiled")
+        knots, C, D = local_quadratic(s_pts, P, lo, hi, 5e-4, h)
         np.testing.assert_array_equal(knots, ref[0])
         np.testing.assert_allclose(C, ref[1], rtol=0, atol=1e-14)
         np.testing.assert_allclose(D, ref[2], rtol=0, atol=1e-10)
+    # continuous in the points: moving one point by 1e-9 m moves the fit by far less
+    knots, C0, _ = local_quadratic(s_pts, P, lo, hi, 5e-4, 0.003)
+    s_pts[len(P) // 2] += 1e-9
+    _, C1, _ = local_quadratic(s_pts, P, lo, hi, 5e-4, 0.003)
+    assert np.abs(C1 - C0).max() < 1e-11
 
 
 def test_compiled_group_median_equals_lexsort_reference():

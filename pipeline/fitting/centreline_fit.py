@@ -6,16 +6,14 @@ order in the bandwidth, so bends stay unbiased), outliers beyond a multiple of t
 distance are dropped, and both ends are found by extrapolating the point count per unit length
 to zero (:mod:`pipeline.fitting.ends`), which symmetric noise cannot shift.
 
-The local fit exists once (:func:`local_quadratic`): the bins are one compiled pass; its
-windows are solved either by NumPy's batched solves (``solve="numpy"``, the same to the bit as
-the NumPy reference of :mod:`pipeline.fitting.centreline_reference`) or compiled
-(``solve="compiled"``, equal to rounding: the window sums are added in another order).
+The local fit exists once (:func:`local_quadratic`), compiled, with every point weighted at
+its own arc length; from the ends (:mod:`pipeline.fitting.ends`) to the magnet every step is
+continuous in the points, so the joints move continuously with the cloud.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import comb
 
 import numpy as np
 
@@ -24,9 +22,7 @@ from pipeline.fitting.ends import ramp_end
 from pipeline.fitting.kernels import (
     end_offsets_nb,
     group_upper_median_nb,
-    lq_bins_nb,
     lq_curve_nb,
-    lq_gather_nb,
     lq_windows_nb,
     nearest_sample_nb,
 )
@@ -53,84 +49,30 @@ def project(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangents: np.ndar
 # --------------------------------------------------------------------------- the local fit
 
 
-def lq_grid(lo: float, hi: float, step: float, h: float):
-    """The local fit's grid: knots from lo to hi about ``step`` apart, ``sub`` bins per knot
-    step of width ``db``, and the window's half-width ``h`` rounded up to ``W`` bins."""
-    nk = max(2, int(np.ceil((hi - lo) / step)) + 1)
-    knots = np.linspace(lo, hi, nk)
-    step = knots[1] - knots[0]
-    sub = 4
-    db = step / sub
-    W = max(2, int(np.ceil(h / db)))
-    return knots, step, sub, db, W, W * db
+def lq_knots(lo: float, hi: float, step: float) -> np.ndarray:
+    """The local fit's knots from lo to hi, about ``step`` apart (at least two)."""
+    return np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / step)) + 1))
 
 
-def local_quadratic(
-    s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: float, h: float, solve: str
-):
+def local_quadratic(s: np.ndarray, P: np.ndarray, lo: float, hi: float, step: float, h: float):
     """Centreline samples c(s_k), s_k = lo..hi, by tricube-weighted local quadratic regression.
 
     A local quadratic fit of the points against their arc-length coordinate reproduces a
     curve up to its cubic term, so a bend's centre is not pulled inward as by a plain slab
-    average (bias ~ kappa h^2 / 2 for a local mean or line). Points are binned (a quarter of
-    the knot step) and the weights taken at bin centres, so that the cost is one pass over the
-    points plus a small batched solve; the fit inside each window stays exact. Knots closer
-    than ``h`` to an end use the polynomial of the nearest two-sided window (a one-sided
-    quadratic is unstable). Returns (knots, C, D): centreline and unit tangents at the knots.
-
-    ``solve="numpy"``: the bins compiled (:func:`~pipeline.fitting.kernels.lq_bins_nb`, sums in
-    the reference's order), the windows by NumPy's products and solves, the same to the bit as
-    the reference. ``solve="compiled"``: through the windows' solves
-    (:func:`~pipeline.fitting.kernels.lq_windows_nb`, ~0.3 ms against ~0.7 ms), equal to
-    rounding (~1e-16 m, ~1e-13 in the tangents of the ill-conditioned end windows).
+    average (bias ~ kappa h^2 / 2 for a local mean or line). Every point is weighted at its own
+    arc length, so the fit moves continuously with the points (weights taken at the centres of
+    bins would jump as a point crosses a bin edge, and a carved cloud's arc lengths sit on its
+    grid). Knots closer than ``h`` to an end use the polynomial of the nearest two-sided window
+    (a one-sided quadratic is unstable). Compiled (:func:`~pipeline.fitting.kernels.lq_windows_nb`;
+    NumPy reference in :mod:`pipeline.fitting.centreline_reference`). Returns (knots, C, D):
+    centreline and unit tangents at the knots.
     """
-    knots, step, sub, db, W, h = lq_grid(lo, hi, step, h)
-    nk = knots.size
-    s = np.ascontiguousarray(s, dtype=np.float64)
-    P = np.ascontiguousarray(P, dtype=np.float64)
-    if solve == "compiled":
-        beta, ok = lq_windows_nb(s, P, float(lo), float(db), W, float(h), nk, sub)
-    elif solve == "numpy":
-        S, T = lq_bins_nb(s, P, float(lo), float(db), W, (nk - 1) * sub)
-        beta, ok = lq_windows(S, T, nk, sub, db, W, h)
-    else:
-        raise ValueError(f"local_quadratic: solve must be 'numpy' or 'compiled', got {solve!r}")
-    return lq_curve(knots, beta, ok, step, h)
-
-
-def lq_windows(S: np.ndarray, T: np.ndarray, nk: int, sub: int, db: float, W: int, h: float):
-    """The windows' quadratics from the bins' sums ``S`` (nb, 5) and ``T`` (nb, 3, 3) by
-    NumPy's products and batched solves: beta (nk, power, axis), NaN where a window is not
-    solvable, and ok (nk,)."""
-    o = np.arange(-W, W + 1)
-    d = o * db
-    w = np.clip(1.0 - np.abs(d / h) ** 3, 0.0, None) ** 3
-    # sum over a bin of u^p, u = (e + d) / h, is sum_i C(p, i) d^(p-i) S_i / h^p
-    A = np.zeros((o.size, 5, 5))
-
-    for p in range(5):
-        for i in range(p + 1):
-            A[:, p, i] = comb(p, i) * d ** (p - i) / h**p
-    idx = W + np.arange(nk)[:, None] * sub + o[None, :]  # (nk, 2W+1)
-    Aw = A * w[:, None, None]  # (o, p, i)
-    # S[idx].reshape(nk, -1), gathered compiled (the same values in the same C order: BLAS's
-    # product packs its operands, so it is the same product)
-    Mu = lq_gather_nb(S, W, sub, nk) @ Aw.transpose(0, 2, 1).reshape(-1, 5)  # (nk, p)
-    A3 = Aw[:, :3, :3].transpose(0, 2, 1).reshape(-1, 3)  # (o*i, a)
-    # this operand is a strided view (no copy), whose product NumPy sums in its own loop, not
-    # BLAS's: a contiguous gather would be summed otherwise, so it stays as it is
-    Tw = T[idx].transpose(0, 3, 1, 2).reshape(nk, 3, -1)  # (nk, x, o*i)
-    rhs = (Tw @ A3).transpose(0, 2, 1)  # (nk, a, x)
-    G = np.stack([Mu[:, 0:3], Mu[:, 1:4], Mu[:, 2:5]], axis=1)  # Hankel (nk, 3, 3)
-    # a window needs a few points spread on both sides for a quadratic
-    ok = (Mu[:, 0] >= 4.0 * w.max() * 0.5) & (Mu[:, 2] >= 0.02 * np.maximum(Mu[:, 0], 1e-300))
-    if ok.any():  # condition of the symmetric normal matrices from their eigenvalues
-        ev = np.abs(np.linalg.eigvalsh(G[ok]))
-        ok[ok] &= (ev.min(axis=1) > 0) & (ev.max(axis=1) < 1e8 * ev.min(axis=1))
-    beta = np.full((nk, 3, 3), np.nan)
-    if ok.any():
-        beta[ok] = np.linalg.solve(G[ok], rhs[ok])
-    return beta, ok
+    knots = lq_knots(lo, hi, step)
+    order = np.argsort(s, kind="stable")
+    s_sorted = np.ascontiguousarray(np.asarray(s, dtype=np.float64)[order])
+    P_sorted = np.ascontiguousarray(np.asarray(P, dtype=np.float64)[order])
+    beta, ok = lq_windows_nb(s_sorted, P_sorted, knots, float(h))
+    return lq_curve(knots, beta, ok, knots[1] - knots[0], h)
 
 
 def lq_curve(knots: np.ndarray, beta: np.ndarray, ok: np.ndarray, step: float, h: float):
@@ -198,9 +140,7 @@ def _trim_pass(P, s, keep, voxel: float, cfg: FittingConfig, catheter: Catheter 
     keep = keep & (s >= lo - 1e-3) & (s <= hi + 1e-3)
     if hi - lo <= 4 * cfg.centreline_step_m or keep.sum() < cfg.min_points:
         raise ValueError(f"the cloud is only {1e3 * (hi - lo):.2f} mm long along its centreline")
-    knots, C, D = local_quadratic(
-        s[keep], P[keep], lo, hi, cfg.centreline_step_m, cfg.bandwidth_m, solve="numpy"
-    )
+    knots, C, D = local_quadratic(s[keep], P[keep], lo, hi, cfg.centreline_step_m, cfg.bandwidth_m)
     ext = cfg.end_margin_m + cfg.end_window_m
     samples = samples_along(knots, C, D, cfg.centreline_step_m / 2, ext)
     s_new, d, _j = project(P, *samples)
@@ -228,7 +168,13 @@ def _trim_limits(s, d, s_kept, knots, voxel: float, cfg: FittingConfig, catheter
     if catheter is not None and cfg.tube_constraint:
         # the tube-radius constraint: nothing of the body lies farther than its radius
         s_tip = min(
-            ramp_end(np.sort(s_kept), cfg.end_margin_m, cfg.end_window_m, low=False),
+            ramp_end(
+                np.sort(s_kept),
+                cfg.end_margin_m,
+                cfg.end_window_m,
+                low=False,
+                span=min(3.0 * cfg.end_window_m, catheter.magnet_length_m - cfg.end_margin_m),
+            ),
             float(s_kept.min()) + 1.05 * catheter.length_m,
         )
         wide = s >= s_tip - catheter.magnet_length_m - 2 * cfg.bandwidth_m
@@ -268,7 +214,11 @@ def centreline_ends(
     if voxel <= 0 and n_points < 400:  # a sparse set of centres (e.g. ultrasound): the extremes
         margin = 0.0
     s0 = ramp_end(s_sorted, margin, window, low=True)
-    s1 = ramp_end(s_sorted, margin, window, low=False)
+    # a magnet's end: its density measured on the magnet alone
+    span_tip = None
+    if catheter is not None and catheter.magnet_length_m > 0:
+        span_tip = min(3.0 * window, catheter.magnet_length_m - margin)
+    s1 = ramp_end(s_sorted, margin, window, low=False, span=span_tip)
     if base_world is not None:
         s0 = float(project(base_world[None], *arc.samples)[0][0])
     if s1 - s0 <= 2 * cfg.centreline_step_m:
@@ -288,20 +238,29 @@ def centreline_ends(
     return Ends(s0, s1, bool(known_len))
 
 
-def final_centreline(sk: np.ndarray, Pk: np.ndarray, ends: Ends, cfg: FittingConfig):
+def final_centreline(
+    sk: np.ndarray, Pk: np.ndarray, ends: Ends, cfg: FittingConfig, catheter: Catheter | None
+):
     """Step 4, the centreline between the ends from the kept points (arc lengths ``sk``,
     points ``Pk``): (knots, C, D, bandwidth used). The ends are fixed, so from here on the fit
     is continuous in its input and the compiled local fit serves."""
     h = cfg.bandwidth_m
     s0, s1 = ends.s0, ends.s1
-    knots, C, D = local_quadratic(sk, Pk, s0, s1, cfg.centreline_step_m, h, solve="compiled")
+    knots, C, D = local_quadratic(sk, Pk, s0, s1, cfg.centreline_step_m, h)
     # tight bends: the fourth-order smoothing bias grows as (kappa h)^4; narrow the window
     # where the shape needs it (a radius under 2.5 bandwidths), at the price of more noise
-    turn = np.arccos(np.clip(np.einsum("ij,ij->i", D[:-1], D[1:]), -1, 1))
-    k_max = np.percentile(turn / np.maximum(np.diff(knots), 1e-12), 90) if turn.size else 0.0
+    # (the curvature from tangents one bandwidth apart: between neighbouring knots the
+    # tangents' own noise reads as a bend; the first and last bandwidth left out, where the
+    # ends' windows are one-sided, and a known magnet's stretch, whose two-view phantom bends
+    # the centreline's end: its turns would decide the bandwidth, and one voxel would change it)
+    m = max(1, int(np.rint(h / (knots[1] - knots[0]))))
+    tip_skip = h + (catheter.magnet_length_m + 2 * h if catheter is not None else 0.0)
+    inner = (knots[:-m] >= s0 + h) & (knots[m:] <= s1 - tip_skip)
+    turn = np.arccos(np.clip(np.einsum("ij,ij->i", D[:-m], D[m:]), -1, 1))[inner]
+    k_max = np.percentile(turn / (knots[m] - knots[0]), 90) if turn.size else 0.0
     if k_max * h > 0.4:
         h = max(0.5 * h, 0.4 / k_max)
-        knots, C, D = local_quadratic(sk, Pk, s0, s1, cfg.centreline_step_m, h, solve="compiled")
+        knots, C, D = local_quadratic(sk, Pk, s0, s1, cfg.centreline_step_m, h)
     if cfg.hull_slice_axis_world is not None:
         axis = np.asarray(cfg.hull_slice_axis_world, dtype=np.float64)
         C = hull_slice_centres(Pk, sk, knots, C, D, axis, h)

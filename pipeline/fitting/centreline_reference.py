@@ -1,5 +1,5 @@
 """NumPy/SciPy references of the compiled steps of :mod:`pipeline.fitting.centreline_fit`
-(tests only): the projection by a KD-tree, the local fit's bins by bincounts, the per-knot
+(tests only): the projection by a KD-tree, the local fit by one weight matrix, the per-knot
 upper median by a lexsort, and the ends' lateral offsets."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.fitting.centreline_fit import lq_curve, lq_grid, lq_windows
+from pipeline.fitting.centreline_fit import lq_curve, lq_knots
 
 
 def project_reference(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangents: np.ndarray):
@@ -21,35 +21,23 @@ def project_reference(P: np.ndarray, samples: np.ndarray, s: np.ndarray, tangent
 
 
 def local_quadratic_reference(s, P, lo: float, hi: float, step: float, h: float):
-    """:func:`pipeline.fitting.centreline_fit.local_quadratic` with the bins from bincounts
-    (:func:`lq_bins_reference`); the windows solved as its ``solve="numpy"``."""
-    knots, step, sub, db, W, h = lq_grid(lo, hi, step, h)
-    nk = knots.size
-    S, T = lq_bins_reference(s, P, float(lo), float(db), W, (nk - 1) * sub)
-    beta, ok = lq_windows(S, T, nk, sub, db, W, h)
-    return lq_curve(knots, beta, ok, step, h)
-
-
-def lq_bins_reference(s, P, lo, db, W, last):
-    """Per-bin sums of e^j (j < 5) and of the points times e^j (j < 3), e the offset from the
-    bin centre: S (nb, 5), T (nb, 3 powers, 3 axes)."""
-    ib = np.rint((s - lo) / db).astype(np.int64)
-    sel = (ib >= -W) & (ib <= last + W)
-    e = s[sel] - (lo + ib[sel] * db)
-    ib = ib[sel] + W
-    nb = last + 2 * W + 1
-    Ps = P[sel]
-    e2 = e * e  # powers by products: float ** int goes through pow() per element
-    ep = [np.ones_like(e), e, e2, e2 * e, e2 * e2]
-    S = np.stack([np.bincount(ib, ep[j], nb) for j in range(5)], axis=1)  # (nb, 5)
-    T = np.stack(
-        [
-            np.stack([np.bincount(ib, Ps[:, a] * ep[j], nb) for a in range(3)], axis=1)
-            for j in range(3)
-        ],
-        axis=1,
-    )  # (nb, 3 powers, 3 axes)
-    return S, T
+    """:func:`pipeline.fitting.centreline_fit.local_quadratic` by NumPy: the tricube weights of
+    all points for all knots as one matrix, the windows' moments and sums by products, and
+    batched solves."""
+    knots = lq_knots(lo, hi, step)
+    u = (np.asarray(s, dtype=np.float64)[None, :] - knots[:, None]) / h  # (nk, n)
+    w = np.clip(1.0 - np.abs(u) ** 3, 0.0, None) ** 3
+    mu = np.stack([(w * u**p).sum(axis=1) for p in range(5)], axis=1)  # (nk, 5)
+    rhs = np.stack([(w * u**p) @ P for p in range(3)], axis=1)  # (nk, power, axis)
+    G = np.stack([mu[:, 0:3], mu[:, 1:4], mu[:, 2:5]], axis=1)  # Hankel (nk, 3, 3)
+    ok = (mu[:, 0] >= 2.0) & (mu[:, 2] >= 0.02 * np.maximum(mu[:, 0], 1e-300))
+    if ok.any():
+        ev = np.abs(np.linalg.eigvalsh(G[ok]))
+        ok[ok] &= (ev.min(axis=1) > 0) & (ev.max(axis=1) < 1e8 * ev.min(axis=1))
+    beta = np.full((knots.size, 3, 3), np.nan)
+    if ok.any():
+        beta[ok] = np.linalg.solve(G[ok], rhs[ok])
+    return lq_curve(knots, beta, ok, knots[1] - knots[0], h)
 
 
 def group_upper_median_reference(

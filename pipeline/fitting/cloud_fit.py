@@ -21,12 +21,15 @@ and places the joints on that centreline at equal arc length
 the base and ends at the tip. ``method="thesis"`` is the published algorithm
 (:mod:`pipeline.fitting.thesis`).
 
-The compiled steps (:mod:`pipeline.fitting.kernels`) give their NumPy references' results to
-the bit up to the ends (march, projections, the trimming loop's local fits): the ends come from
-counts of arc lengths in bins, and a carved cloud's arc lengths sit on its grid, so a last-bit
-change can tip a bin count and move an end and the joints by up to millimetres (a one-ulp
-perturbation of carved clouds of the simulated scenarios moved joints by up to 3 mm). After the
-ends the fit is continuous in its input and the compiled steps agree to rounding.
+Every step after the march is continuous in the points, so the joints move continuously with
+the cloud (tests/fitting/test_stability.py): the ends come from smooth point densities
+(:mod:`pipeline.fitting.ends`; the binned counts they replace sat on a carved cloud's grid, and a
+one-ulp change of the cloud moved joints by up to 3 mm), the local fit weights every point at
+its own arc length, the base and the magnet's centre are taper-weighted means, the magnet's
+start an interpolated crossing and its face a continuous minimum. What is left discrete is the
+coarse march (which points a step's ball holds) and the trimming (which points lie beyond the
+limit); a one-voxel change of a carved cloud moves the joints by ~0.01 voxel typically, up to
+~0.5 voxel on the simulated scenarios' bends of 100 deg and more.
 """
 
 from __future__ import annotations
@@ -76,7 +79,7 @@ def fit_links(
     known_base = T[:3, 3] if cfg.base == "known" else None
     ends = centreline_ends(arc, P.shape[0], voxel, known_base, cfg, catheter)
     sk, Pk = arc.s[arc.keep], P[arc.keep]
-    knots, C, D, h = final_centreline(sk, Pk, ends, cfg)
+    knots, C, D, h = final_centreline(sk, Pk, ends, cfg, catheter)
     # 4a. The ends' lateral offsets from their own points.
     C = end_offsets(sk, Pk, knots, C, D, ends, h, cfg.min_points)
     # 4b. The magnet, a rigid cylinder wider than the body, joined to the body's centreline.

@@ -231,34 +231,6 @@ def _run_bounds(X, B):
 
 
 @njit(cache=True)
-def lq_bins_nb(s, P, lo, db, W, last):
-    """:func:`~pipeline.fitting.centreline_reference.lq_bins_reference` in one pass: the same products, summed in the same (point) order as
-    np.bincount, so the sums are identical."""
-    nb = last + 2 * W + 1
-    S = np.zeros((nb, 5))
-    T = np.zeros((nb, 3, 3))
-    for i in range(s.size):
-        ib = np.int64(np.rint((s[i] - lo) / db))
-        if ib < -W or ib > last + W:
-            continue
-        e = s[i] - (lo + ib * db)
-        b = ib + W
-        e2 = e * e
-        e3 = e2 * e
-        S[b, 0] += 1.0
-        S[b, 1] += e
-        S[b, 2] += e2
-        S[b, 3] += e3
-        S[b, 4] += e2 * e2
-        for a in range(3):
-            x = P[i, a]
-            T[b, 0, a] += x * 1.0
-            T[b, 1, a] += x * e
-            T[b, 2, a] += x * e2
-    return S, T
-
-
-@njit(cache=True)
 def group_upper_median_nb(g, d, n):
     """:func:`~pipeline.fitting.centreline_reference.group_upper_median_reference` by a counting sort into groups and a sort of each group:
     the same values (a rank's value does not depend on how ties are ordered)."""
@@ -279,59 +251,6 @@ def group_upper_median_nb(g, d, n):
             part = np.sort(v[starts[k] : starts[k + 1]])
             med[k] = part[counts[k] // 2]
     return counts, med
-
-
-@njit(cache=True)
-def lq_windows_nb(s, P, lo, db, W, h, nk, sub):
-    """The windows of the local quadratic fit (:mod:`pipeline.fitting.centreline_fit`): the bins (:func:`lq_bins_nb`), then per knot
-    the tricube-weighted moments of u = (s - knot) / h (the bin-offset expansion as there),
-    the conditioning test and the solve of the 3x3 normal equations. Returns beta
-    (nk, power, axis), NaN where a window is not solvable, and ok (nk,)."""
-    last = (nk - 1) * sub
-    no = 2 * W + 1
-    binom = np.array(
-        [[1, 0, 0, 0, 0], [1, 1, 0, 0, 0], [1, 2, 1, 0, 0], [1, 3, 3, 1, 0], [1, 4, 6, 4, 1]]
-    )
-    Aw = np.zeros((no, 5, 5))
-    wmax = 0.0
-    for k in range(no):
-        d = (k - W) * db
-        w = max(1.0 - abs(d / h) ** 3, 0.0) ** 3
-        wmax = max(wmax, w)
-        for p in range(5):
-            for i in range(p + 1):
-                Aw[k, p, i] = binom[p, i] * d ** (p - i) / h**p * w
-    S, T = lq_bins_nb(s, P, lo, db, W, last)
-    beta = np.full((nk, 3, 3), np.nan)
-    ok = np.zeros(nk, dtype=np.bool_)
-    G = np.empty((3, 3))
-    rhs = np.empty((3, 3))
-    mu = np.empty(5)
-    for kn in range(nk):
-        mu[:] = 0.0
-        rhs[:] = 0.0
-        for k in range(no):
-            b = kn * sub + k  # bin W + kn sub + (k - W)
-            for p in range(5):
-                for i in range(p + 1):
-                    mu[p] += S[b, i] * Aw[k, p, i]
-            for p in range(3):
-                for i in range(p + 1):
-                    c = Aw[k, p, i]
-                    for x in range(3):
-                        rhs[p, x] += T[b, i, x] * c
-        # a window needs a few points spread on both sides for a quadratic
-        if not (mu[0] >= 4.0 * wmax * 0.5 and mu[2] >= 0.02 * max(mu[0], 1e-300)):
-            continue
-        for r in range(3):
-            for q in range(3):
-                G[r, q] = mu[r + q]
-        ev = np.abs(np.linalg.eigvalsh(G))  # condition of the symmetric normal matrix
-        if not (ev.min() > 0 and ev.max() < 1e8 * ev.min()):
-            continue
-        ok[kn] = True
-        beta[kn] = np.linalg.solve(G, rhs)
-    return beta, ok
 
 
 @njit(cache=True)
@@ -420,15 +339,55 @@ def dp_passes_nb(x, y, m_max, min_len):
 
 
 @njit(cache=True)
-def lq_gather_nb(S, W, sub, nk):
-    """S[idx].reshape(nk, -1) for idx = W + k sub + o (o = -W..W)."""
-    no = 2 * W + 1
-    Sw = np.empty((nk, no * 5))
+def lq_windows_nb(s, P, knots, h):
+    """The windows of the local quadratic fit (:mod:`pipeline.fitting.centreline_fit`): per
+    knot, the tricube weights (1 - |u|^3)^3 of u = (s - knot) / h at every point's own arc
+    length (``s`` sorted ascending, ``P`` in its order), their moments and the points'
+    weighted sums, the conditioning test and the solve of the 3x3 normal equations. Returns
+    beta (nk, power, axis), NaN where a window is not solvable, and ok (nk,)."""
+    nk, n = knots.size, s.size
+    beta = np.full((nk, 3, 3), np.nan)
+    ok = np.zeros(nk, dtype=np.bool_)
+    G = np.empty((3, 3))
+    rhs = np.empty((3, 3))
+    mu = np.empty(5)
+    i0 = 0
     for k in range(nk):
-        for o in range(no):
-            for i in range(5):
-                Sw[k, o * 5 + i] = S[k * sub + o, i]
-    return Sw
+        kn = knots[k]
+        while i0 < n and s[i0] < kn - h:
+            i0 += 1
+        mu[:] = 0.0
+        rhs[:] = 0.0
+        i = i0
+        while i < n and s[i] <= kn + h:
+            u = (s[i] - kn) / h
+            a = 1.0 - abs(u) * u * u
+            if a > 0.0:
+                w = a * a * a
+                u2 = u * u
+                mu[0] += w
+                mu[1] += w * u
+                mu[2] += w * u2
+                mu[3] += w * u2 * u
+                mu[4] += w * u2 * u2
+                for x in range(3):
+                    px = P[i, x]
+                    rhs[0, x] += w * px
+                    rhs[1, x] += w * u * px
+                    rhs[2, x] += w * u2 * px
+            i += 1
+        # a window needs a few points spread on both sides for a quadratic
+        if not (mu[0] >= 2.0 and mu[2] >= 0.02 * max(mu[0], 1e-300)):
+            continue
+        for r in range(3):
+            for q in range(3):
+                G[r, q] = mu[r + q]
+        ev = np.abs(np.linalg.eigvalsh(G))  # condition of the symmetric normal matrix
+        if not (ev.min() > 0 and ev.max() < 1e8 * ev.min()):
+            continue
+        ok[k] = True
+        beta[k] = np.linalg.solve(G, rhs)
+    return beta, ok
 
 
 @njit(cache=True)

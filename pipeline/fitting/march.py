@@ -35,11 +35,14 @@ def base_origin(P: np.ndarray, T: np.ndarray, cfg: FittingConfig) -> np.ndarray:
     if gap.size:
         ap = ap[: gap[0] + 1]
     a0 = ramp_end(ap, cfg.end_margin_m, cfg.end_window_m, low=True)
-    near = pool & (axial < a0 + 1e-3)
-    if near.sum() < 3:
-        near = axial <= np.partition(axial, min(8, axial.size - 1))[min(8, axial.size - 1)]
-    lat = P[near] - o - np.outer(axial[near], zb)
-    return o + a0 * zb + lat.mean(axis=0)
+    # the lateral position from the first millimetre, its weight tapered off over the next one
+    # (a hard cut would take or drop a whole grid slice of a carved cloud at once)
+    w = np.where(pool, np.clip((a0 + 2e-3 - axial) / 1e-3, 0.0, 1.0), 0.0)
+    if w.sum() < 3:  # a sparse set (e.g. ultrasound centres): the nine first points
+        k = min(8, axial.size - 1)
+        w = (axial <= np.partition(axial, k)[k]).astype(np.float64)
+    lat = P - o - np.outer(axial, zb)
+    return o + a0 * zb + (w @ lat) / w.sum()
 
 
 def coarse_march(
