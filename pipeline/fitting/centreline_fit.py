@@ -130,10 +130,9 @@ def trimmed_arc_lengths(
 
 
 def _trim_pass(P, s, keep, voxel: float, cfg: FittingConfig, catheter: Catheter | None):
-    """One pass of step 3: the local fit of the kept points between their ends (NumPy solves,
-    the same to the bit as the reference: the ends that follow count grid-quantised arc
-    lengths in bins), every point projected on it, and the points beyond the trimming limit
-    (:func:`_trim_limits`) dropped."""
+    """One pass of step 3: the local fit of the kept points between their ends, every point
+    projected on it, and the points beyond the trimming limit (:func:`_trim_limits`) dropped.
+    (The trimming is the step that stays discrete: a point crosses its limit whole.)"""
     sk = np.sort(s[keep])
     lo = ramp_end(sk, cfg.end_margin_m, cfg.end_window_m, low=True) - 1e-3
     hi = ramp_end(sk, cfg.end_margin_m, cfg.end_window_m, low=False) + 1e-3
