@@ -71,7 +71,9 @@ RESULT_COLUMNS = [
     "frame", "t_ns", "estimator", "status", "reason",
     "tip_x_m", "tip_y_m", "tip_z_m", "err_x_mm", "err_y_mm", "err_z_mm", "err_mm",
     "quality", "tip_std_x_m", "tip_std_y_m", "tip_std_z_m",
+    "tip_cov_xx_m2", "tip_cov_xy_m2", "tip_cov_xz_m2", "tip_cov_yy_m2", "tip_cov_yz_m2", "tip_cov_zz_m2",
 ]  # fmt: skip
+_COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> str:
@@ -79,8 +81,9 @@ def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> st
 
     ``quality`` is the frame's vision quality on the ``vision`` row (ok, degraded, suspect;
     ``reason`` says why it is not ok) and ``ok`` on the others (the observers reject suspect
-    vision); ``tip_std_*_m`` the tip's standard deviation per world axis where the estimator
-    gives a covariance (the vision tip's refinement, the EKF).
+    vision); ``tip_std_*_m`` the tip's standard deviation per world axis and ``tip_cov_*_m2``
+    its covariance (upper triangle) where the estimator gives one (the vision tip's
+    refinement, the EKF).
     """
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -92,7 +95,7 @@ def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> st
             if tip is None:
                 status = "dropped"
                 reason = r.reason or f"{name}: no estimate"
-                w.writerow([r.index, r.t_ns, name, status, reason] + [""] * 11)
+                w.writerow([r.index, r.t_ns, name, status, reason] + [""] * 17)
                 continue
             tip = np.asarray(tip, dtype=np.float64)
             vision = name == "vision"
@@ -105,8 +108,11 @@ def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> st
                 row += [""] * 4
             row.append(r.quality if vision else "ok")
             cov = r.tips_cov_world_m2.get(name)
-            std = [""] * 3 if cov is None else [repr(float(x)) for x in np.sqrt(np.diag(cov))]
-            w.writerow(row + std)
+            if cov is None:
+                w.writerow(row + [""] * 9)
+                continue
+            std = [repr(float(x)) for x in np.sqrt(np.diag(cov))]
+            w.writerow(row + std + [repr(float(cov[i, j])) for i, j in _COV_INDEX])
     return buf.getvalue()
 
 

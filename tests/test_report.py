@@ -271,13 +271,13 @@ def _synthetic_run(out: Path, frames: int = 1640, n_est: int = 7, seed: int = 0)
             if name == "vision" and i in dropped:
                 rows.append(
                     [i, i * 50_000_000, name, "dropped", f"frame {i}: camera top: bad png"]
-                    + [""] * 11
+                    + [""] * 17
                 )
                 continue
             d = (tips[name][i] - truth[i]) * 1e3
             rows.append([i, i * 50_000_000, name, "ok", ""] + [repr(float(x)) for x in tips[name][i]]
                         + [repr(float(x)) for x in d] + [repr(float(np.linalg.norm(d)))]
-                        + ["ok", "", "", ""])  # fmt: skip
+                        + ["ok"] + [""] * 9)  # fmt: skip
     for name in names:
         keep = [i for i in range(frames) if not (name == "vision" and i in dropped)]
         diff = tips[name][keep] - truth[keep]

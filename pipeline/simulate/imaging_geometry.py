@@ -84,8 +84,20 @@ class CalibrationError:
         )
 
     def perturb(self, rig: Rig, rng: np.random.Generator | None = None) -> Rig:
+        """The rig as its calibration left it, carrying that calibration's 1-sigma figures
+        (as ``cathtrack calibrate`` writes them), so that the tracker can account for them."""
+        from dataclasses import replace
+
         rng = rng or np.random.default_rng(self.seed)
         cams = {n: self.perturb_camera(c, self.draw(rng)) for n, c in rig.cameras.items()}
+        f = float(np.mean([c.K[0, 0] for c in cams.values()]))
+        sigmas = {
+            "sigma_f_px": self.sigma_focal_rel * f,
+            "sigma_c_px": self.sigma_pp_px,
+            "sigma_rot_rad": math.radians(self.sigma_rot_deg),
+            "sigma_t_m": self.sigma_trans_m,
+        }
+        cams = {n: replace(c, **sigmas) for n, c in cams.items()}
         prov = dict(rig.provenance)
         prov["perturbed"] = f"calibration error drawn from {self!r}"
         return Rig(cams, prov)
