@@ -247,7 +247,7 @@ def main() -> None:
     )
     theta = fit.theta if fit is not None else np.zeros((5, 2))
     carved_pts, filt_pts = carved.points_world, filtered.points_world
-    # the truth centreline as a recording gives it: 201 samples (1/4 mm)
+    # the truth centerline as a recording gives it: 201 samples (1/4 mm)
     truth = scene.centerline_world[np.linspace(0, len(scene.centerline_world) - 1, 201).astype(int)]
 
     frames = []

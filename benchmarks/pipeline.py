@@ -2,7 +2,7 @@
 
 Stages: segmentation (OpenCV), carving (C++), filtering and fitting (NumPy/SciPy, numba), as
 :class:`pipeline.vision.VisionChain` (the chain ``cathtrack run`` runs) composes them, then the refinement from the silhouettes (tip and
-centreline, timed apart: the issue's target counts the first four), on decoded 1936x1216 image pairs held in memory and, for
+centerline, timed apart: the issue's target counts the first four), on decoded 1936x1216 image pairs held in memory and, for
 the whole frame, also with PNG decoding; two untimed warm-up frames first (numba compiles or
 loads its kernels on first call). Peers measured in the same run:
 
@@ -108,7 +108,7 @@ def main() -> None:
             for k in stages:
                 T[k].append(ts.get(k, 0.0))
             T["frame"].append(sum(ts.get(k, 0.0) for k in stages))
-            T["refinement"].append(ts.get("tip", 0.0) + ts.get("centreline", 0.0))
+            T["refinement"].append(ts.get("tip", 0.0) + ts.get("centerline", 0.0))
             T["full"].append(wall)
             n_points.append(len(cloud))
             # peers
@@ -162,7 +162,7 @@ def main() -> None:
     for k in ("segmentation", "carving", "filtering", "fitting", "frame"):
         print(f"  {k:13s} {res[f'{k}_median_ms']:8.2f} ms")
     print(
-        f"  + refinement  {res['refinement_median_ms']:8.2f} ms (tip and centreline from the silhouettes)"
+        f"  + refinement  {res['refinement_median_ms']:8.2f} ms (tip and centerline from the silhouettes)"
     )
     print(
         f"  full frame    {res['full_median_ms']:8.2f} ms ({res['frames_per_s_full_decoded']:.1f} frames/s decoded)"

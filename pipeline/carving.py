@@ -438,7 +438,7 @@ def carve_numpy(
 class SyntheticCatheter:
     """A bent catheter and its conservative silhouettes in a set of cameras.
 
-    ``centerline_world`` (M, 3) m samples the centreline every ``ds_m`` from the base (world
+    ``centerline_world`` (M, 3) m samples the centerline every ``ds_m`` from the base (world
     origin) to the tip; the body (radius ``body_radius_m``) runs up to arc length
     ``length_m - magnet_length_m``, the magnet (a rigid cylinder of ``magnet_radius_m``)
     over the straight last ``magnet_length_m``. ``masks`` are supersets of the true
@@ -462,7 +462,7 @@ class SyntheticCatheter:
         """True for points (N, 3) m inside the catheter.
 
         The magnet is an exact cylinder. The body is the union of balls of its radius around
-        dense centreline samples (spacing ``ds_m``): the swept tube minus a sliver of depth
+        dense centerline samples (spacing ``ds_m``): the swept tube minus a sliver of depth
         ds^2 / (8 r) at its wall (12 nm for the defaults), so "inside" here implies inside;
         the body ends flat at the base.
         """
@@ -485,7 +485,7 @@ class SyntheticCatheter:
 def _bent_centerline(
     length_m: float, straight_m: float, ds_m: float, kappa_per_m: float, tau_per_m: float
 ):
-    """Centreline from the base at the origin along world +x, with constant curvature and
+    """Centerline from the base at the origin along world +x, with constant curvature and
     torsion (a helix arc, bent in 3-D) up to ``length_m - straight_m``, then straight."""
     n = round(length_m / ds_m) + 1
     n_bent = round((length_m - straight_m) / ds_m)

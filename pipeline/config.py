@@ -34,9 +34,12 @@ class _Section(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _none_from_toml(cls, data):
-        """``key = "none"`` is None for the keys that may be None (the others refuse it)."""
+        """``key = "none"`` is None for the keys that may be None (the others refuse it).
+        Keys spelt the British way (``refine_centreline``), as configs of cathtrack 0.1 have
+        them, read as their ``centerline`` names."""
         if not isinstance(data, dict):
             return data
+        data = {k.replace("centreline", "centerline"): v for k, v in data.items()}
         out = dict(data)
         for key, value in data.items():
             field = cls.model_fields.get(key)
@@ -214,7 +217,7 @@ class FilteringConfig(_Section):
         0.0, ge=0, description="voxel downsampling after filtering; 0 = off"
     )
     tube_trim: bool = Field(
-        True, description="remove phantom volume outside the tube around a centreline"
+        True, description="remove phantom volume outside the tube around a centerline"
     )
     # A run always knows the recording's catheter, whose dimensions win: these serve only
     # filter_cloud(catheter=None) (a bare cloud, e.g. in a benchmark).
@@ -230,12 +233,12 @@ class FilteringConfig(_Section):
     trim_margin_voxels: float = Field(
         0.87, ge=0, description="extra radius in voxels (half a voxel diagonal)"
     )
-    centreline_step_m: float = Field(
-        0.001, gt=0, description="slab length of the trimming centreline"
+    centerline_step_m: float = Field(
+        0.001, gt=0, description="slab length of the trimming centerline"
     )
-    centreline_method: Literal["track", "geodesic"] = Field(
+    centerline_method: Literal["track", "geodesic"] = Field(
         "track",
-        description="trimming centreline: followed from the base by continuity (mean shift), "
+        description="trimming centerline: followed from the base by continuity (mean shift), "
         "or medians of slabs of geodesic distance",
     )
     track_kernel_voxels: float = Field(
@@ -315,7 +318,7 @@ class FittingConfig(_Section):
     auto_tolerance_m: float = Field(
         0.0001,
         gt=0,
-        description="auto: fewest links whose chain stays this close to the centreline",
+        description="auto: fewest links whose chain stays this close to the centerline",
     )
     method: Literal["robust", "thesis"] = Field(
         "robust", description="thesis: the MATLAB algorithm as published (for comparison)"
@@ -347,15 +350,15 @@ class FittingConfig(_Section):
     use_known_length: bool = Field(
         False,
         description="tip one catheter length from the base when a Catheter is passed "
-        "(worse on two-view carved clouds, whose magnet phantom bends the centreline's end)",
+        "(worse on two-view carved clouds, whose magnet phantom bends the centerline's end)",
     )
     base_search_radius_m: float = Field(
         0.004, gt=0, description="the base is sought among points this close to the insertion axis"
     )
     march_step_m: float = Field(0.0025, gt=0, description="step of the coarse line-fit march")
     min_points: int = Field(8, ge=3, description="fewer points: the frame is dropped")
-    bandwidth_m: float = Field(0.003, gt=0, description="half-width of the local centreline fit")
-    centreline_step_m: float = Field(0.0005, gt=0, description="spacing of centreline samples")
+    bandwidth_m: float = Field(0.003, gt=0, description="half-width of the local centerline fit")
+    centerline_step_m: float = Field(0.0005, gt=0, description="spacing of centerline samples")
     trim_factor: float = Field(
         2.5, gt=1, description="drop points farther than this x local median distance"
     )
@@ -373,9 +376,9 @@ class FittingConfig(_Section):
     refine_tip: bool = Field(
         True, description="refine the magnet's tip from the silhouettes (pipeline/tip.py)"
     )
-    refine_centreline: bool = Field(
+    refine_centerline: bool = Field(
         True,
-        description="refine the body's centreline from the silhouettes (pipeline/centreline.py)",
+        description="refine the body's centerline from the silhouettes (pipeline/centerline.py)",
     )
     moving_average: int = Field(1, ge=1, description="frames; 1 = off")
     moving_average_mode: Literal["causal", "centred"] = "causal"
@@ -396,7 +399,7 @@ class QualityConfig(_Section):
         0.9,
         ge=0,
         le=1,
-        description="least fraction of the re-projected centreline on each camera's mask",
+        description="least fraction of the re-projected centerline on each camera's mask",
     )
     max_unexplained: float = Field(
         0.15,

@@ -99,7 +99,7 @@ class ObserverEstimator:
     """An observer (Luenberger or EKF) fed the delayed field and the vision angles if any.
 
     The vision angles are those of the observer's chain (n links of L/n, resampled from the
-    fit's centreline by :func:`vision_chain_angles`), the measurement the observers expect.
+    fit's centerline by :func:`vision_chain_angles`), the measurement the observers expect.
     """
 
     def __init__(
@@ -148,7 +148,7 @@ def vision_chain_angles(
 ) -> np.ndarray:
     """Vision joint angles (F, n, 2) in the PRBM chain of n links of L/n; NaN where vision failed.
 
-    The fitter's links need not be L/n long: its dense centreline is resampled into the chain
+    The fitter's links need not be L/n long: its dense centerline is resampled into the chain
     (pipeline.kinematics.theta_from_centerline), so identification sees the PRBM's geometry.
     """
     theta = np.full((len(fits), n, 2), np.nan)

@@ -16,17 +16,17 @@
    around a tube seen from above and from the side that is a square prism round the disc
    (4/pi - 1 = 27% more volume), and where two parts of a strongly bent body cross in the two
    views, ghost blocks as thick as the body and attached to it. The catheter is a tube of
-   known radius round a centreline, and the centreline is found by following the body from
-   the base by continuity (:func:`_track_centreline`): each step's centre is the mean of the
+   known radius round a centerline, and the centerline is found by following the body from
+   the base by continuity (:func:`_track_centerline`): each step's centre is the mean of the
    cross-section one step ahead; a section wider than the two-view square round the tube
    holds a ghost block, and there the centre is the local mode of a kernel of the body's
    radius started from the prediction, with the turn per step bounded. Every point farther
    from the track than the body radius plus ``trim_margin_voxels`` voxels is dropped; the
    magnet (rigid, straight) continues the body's end tangent and keeps a cylinder of its
-   radius plus ``magnet_margin_voxels``. ``centreline_method="geodesic"`` keeps the earlier
-   centreline (medians of slabs of geodesic distance from the base), which ghost blocks pull
+   radius plus ``magnet_margin_voxels``. ``centerline_method="geodesic"`` keeps the earlier
+   centerline (medians of slabs of geodesic distance from the base), which ghost blocks pull
    off the body, and keeps the magnet as carved.
-   :func:`phantom_fraction` measures what is left against a true centreline.
+   :func:`phantom_fraction` measures what is left against a true centerline.
 5. Optional voxel downsampling (Open3D).
 
 Open3D remains where it is the right tool: voxel downsampling, DBSCAN and statistical
@@ -62,7 +62,7 @@ def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
 def tube_distance(
     points_world: np.ndarray, centerline_world: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Distance (m) of every point to a polyline centreline and the arc length of its foot point."""
+    """Distance (m) of every point to a polyline centerline and the arc length of its foot point."""
     C = np.asarray(centerline_world, dtype=np.float64)
     seg = np.diff(C, axis=0)
     L = np.linalg.norm(seg, axis=1)
@@ -116,7 +116,7 @@ def phantom_fraction(
     magnet_length_m: float = 0.0,
     tol_m: float = 0.0,
 ) -> float:
-    """Share of points farther from the true centreline than the true radius plus ``tol_m``."""
+    """Share of points farther from the true centerline than the true radius plus ``tol_m``."""
     P = np.asarray(points_world, dtype=np.float64)
     if P.shape[0] == 0:
         return float("nan")
@@ -161,7 +161,7 @@ def _components_dense(ijk: np.ndarray, block: int = 1) -> np.ndarray:
     return lab[q[:, 0], q[:, 1], q[:, 2]] - 1
 
 
-def _track_centreline(
+def _track_centerline(
     P: np.ndarray,
     start: np.ndarray,
     direction: np.ndarray,
@@ -173,7 +173,7 @@ def _track_centreline(
     section_m: float = 0.0,
     magnet_section_m: float = 0.0,
 ) -> np.ndarray | None:
-    """Centreline of a tube-shaped cloud followed from the base by continuity.
+    """Centerline of a tube-shaped cloud followed from the base by continuity.
 
     Each step predicts the next centre one ``step`` ahead along the current direction and moves
     it to the mean of the points within ``kernel_m`` of it (a few mean-shift iterations). A tube's
@@ -299,7 +299,7 @@ def _track_centreline(
     return C
 
 
-def _track_centreline_fast(
+def _track_centerline_fast(
     P,
     start,
     direction,
@@ -311,8 +311,8 @@ def _track_centreline_fast(
     section_m,
     magnet_section_m,
 ) -> np.ndarray | None:
-    """:func:`_track_centreline` compiled (:func:`_track_centreline_nb`), the same arguments."""
-    C = _track_centreline_nb(
+    """:func:`_track_centerline` compiled (:func:`_track_centerline_nb`), the same arguments."""
+    C = _track_centerline_nb(
         np.ascontiguousarray(P, dtype=np.float64),
         _SLOPE_WEIGHTS,
         np.ascontiguousarray(start, dtype=np.float64),
@@ -328,10 +328,10 @@ def _track_centreline_fast(
     return None if C.shape[0] == 0 else C
 
 
-def _geodesic_centreline(
+def _geodesic_centerline(
     P: np.ndarray, base: np.ndarray, voxel: float, step: float
 ) -> np.ndarray | None:
-    """Centreline of a tube-shaped cloud: medians of slabs of geodesic distance from the base."""
+    """Centerline of a tube-shaped cloud: medians of slabs of geodesic distance from the base."""
     Q = np.asarray(_pcd(P).voxel_down_sample(max(voxel, step / 2)).points)
     if Q.shape[0] < 4:
         return None
@@ -366,7 +366,7 @@ def _geodesic_centreline(
         Cs = C.copy()
         Cs[1:-1] = (C[:-2] + C[1:-1] + C[2:]) / 3.0
         C = Cs
-    # the first slab's median sits half a slab inside: start the centreline at the base point
+    # the first slab's median sits half a slab inside: start the centerline at the base point
     return np.vstack([Q[np.argmin(g)], C])
 
 
@@ -446,7 +446,7 @@ def filter_cloud(
         l_mag = catheter.magnet_length_m if known else cfg.fallback_magnet_length_m
         Pk = P[idx]
         start = Pk[np.argmin(np.linalg.norm(Pk - base, axis=1))]
-        if cfg.centreline_method == "track":
+        if cfg.centerline_method == "track":
             section_m = (
                 # the two-view hull's square round the body: half-diagonal, plus slack
                 (r_body + voxel / 2) * math.sqrt(2) + cfg.section_slack_voxels * voxel
@@ -458,11 +458,11 @@ def filter_cloud(
                 if cfg.magnet_sections
                 else 0.0
             )
-            C = _track_centreline_fast(
+            C = _track_centerline_fast(
                 Pk,
                 base,
                 T[:3, 2],
-                cfg.centreline_step_m,
+                cfg.centerline_step_m,
                 r_body + cfg.track_kernel_voxels * voxel,
                 cfg.track_max_turn_rad,
                 np.inf if catheter is None else catheter.body_length_m,
@@ -471,23 +471,23 @@ def filter_cloud(
                 magnet_section_m,
             )
         else:
-            C = _geodesic_centreline(Pk, start, voxel, cfg.centreline_step_m)
+            C = _geodesic_centerline(Pk, start, voxel, cfg.centerline_step_m)
         if C is not None:
             d, s = _track_distance_fast(Pk, C) if len(C) > 2 else tube_distance(Pk, C)
             total = np.linalg.norm(np.diff(C, axis=0), axis=1).sum()
             # only the thin body is trimmed: across the magnet (as wide as the slabs are long)
-            # the centreline is a poor axis, so the magnet and a few slabs before it are kept
+            # the centerline is a poor axis, so the magnet and a few slabs before it are kept
             # as carved
             margin = cfg.trim_margin_voxels * voxel
-            if cfg.centreline_method == "track" and cfg.trim_magnet:
+            if cfg.centerline_method == "track" and cfg.trim_magnet:
                 # the track follows the magnet straight on from the body's last direction:
                 # a cylinder of the magnet's radius round it
                 mag = s >= total - l_mag - cfg.magnet_trim_lead_m
                 r_cyl = max(r_mag, r_body) + cfg.magnet_margin_voxels * voxel
                 ok = d <= np.where(mag, r_cyl, r_body + margin)
             else:
-                near_tip = s >= total - l_mag - 3 * cfg.centreline_step_m - 2 * r_mag
-                cap_tip = 2 * max(r_mag, r_body) + 3 * cfg.centreline_step_m  # only strays
+                near_tip = s >= total - l_mag - 3 * cfg.centerline_step_m - 2 * r_mag
+                cap_tip = 2 * max(r_mag, r_body) + 3 * cfg.centerline_step_m  # only strays
                 ok = np.where(near_tip, d <= cap_tip, d <= r_body + margin)
             if ok.sum() >= 8:
                 idx = idx[ok]
@@ -542,7 +542,7 @@ def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
 
 
 @njit(cache=True)
-def _track_centreline_nb(
+def _track_centerline_nb(
     P_in,
     slope_weights,
     start,
@@ -555,7 +555,7 @@ def _track_centreline_nb(
     section_m,
     magnet_section_m,
 ):
-    """:func:`_track_centreline` compiled (the same steps); an empty (0, 3) array for None.
+    """:func:`_track_centerline` compiled (the same steps); an empty (0, 3) array for None.
 
     Vectors are three scalars in the loops: a small array per point would be a heap allocation.
     """

@@ -16,7 +16,7 @@ it). A refused refinement, a mask that holds more than the shape explains (a too
 while the shape lies on it, or a base hidden along the insertion axis (a sheath: the visible
 body starts further along it and the lengths add up) make it ``degraded`` (usable, with
 inflated noise). The checks cost
-well under a millisecond: the centreline is projected at ~0.25 mm steps and the tube is drawn
+well under a millisecond: the centerline is projected at ~0.25 mm steps and the tube is drawn
 only in the masks' bounding boxes.
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 from pipeline.config import QualityConfig
 from pipeline.types import Catheter, LinkFit
 
-_STEP_M = 2.5e-4  # centreline samples for the re-projection, about 3.5 px at BigMag's scale
+_STEP_M = 2.5e-4  # centerline samples for the re-projection, about 3.5 px at BigMag's scale
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ def assess(
     suspect: list[str] = []
     degraded: list[str] = list(refinement_reasons)
     metrics: dict[str, float] = {}
-    C = _centreline(fit)
+    C = _centerline(fit)
     length = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
     T = np.asarray(T_world_base, dtype=np.float64)
     offset = C[0] - T[:3, 3]
@@ -110,16 +110,16 @@ def assess(
 
 
 def reprojection(
-    centreline_world: np.ndarray,
+    centerline_world: np.ndarray,
     catheter: Catheter,
     camera,
     mask: np.ndarray,
     margin_px: float,
 ) -> tuple[float, float]:
-    """(fraction of the centreline's samples that project onto the mask, fraction of the
+    """(fraction of the centerline's samples that project onto the mask, fraction of the
     mask's pixels farther than the tube's image radius + ``margin_px`` from the projected
-    centreline). A sample outside the image counts as off the mask."""
-    C = _resample(np.asarray(centreline_world, dtype=np.float64), _STEP_M)
+    centerline). A sample outside the image counts as off the mask."""
+    C = _resample(np.asarray(centerline_world, dtype=np.float64), _STEP_M)
     uv = camera.project(C)
     h, w = mask.shape
     ok = np.all(np.isfinite(uv), axis=1)
@@ -153,7 +153,7 @@ def reprojection(
     return float(on.mean()), unexplained
 
 
-def _centreline(fit: LinkFit) -> np.ndarray:
+def _centerline(fit: LinkFit) -> np.ndarray:
     C = fit.centerline_world
     return np.asarray(fit.joints_world if C is None else C, dtype=np.float64)
 

@@ -2,7 +2,7 @@
 
 A run's MCAP holds per frame the filtered cloud (``/filter/points``, float32), the commanded
 field and the recording's extra columns (``/field``), the frame's outcome (``/result``:
-status, reason, truth tip) and the truth centreline (``/truth/shape``), plus the effective
+status, reason, truth tip) and the truth centerline (``/truth/shape``), plus the effective
 config and the recording's path in its metadata. Replay feeds the logged clouds to the link
 fitter and the fits, fields and truth to the run loop's estimator pass
 (``pipeline.run.estimate_sequence``: smoothing, PRBM, observers), and writes results.csv with
@@ -89,8 +89,8 @@ def vision_from_logged(fr: ReplayFrame, chain, references: dict | None = None):
             fit = chain.fit(cloud)
         except ValueError as e:
             return VisionOutput(status="dropped", reason=str(e), **common)
-    if fr.centerline_refined_world is not None:  # the silhouettes' centreline: logged
-        fit = chain.fit_centreline(fr.centerline_refined_world)
+    if fr.centerline_refined_world is not None:  # the silhouettes' centerline: logged
+        fit = chain.fit_centerline(fr.centerline_refined_world)
     elif fr.tip_refined_world is not None:  # the run's silhouette tip: an image stage, logged
         fit = chain.with_tip(fit, fr.tip_refined_world)
     force = None

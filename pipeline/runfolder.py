@@ -190,11 +190,11 @@ def quality_summary(tracked: Sequence[FrameResult]) -> dict:
 
 
 def _refinement_summary(vision: Sequence[VisionOutput]) -> dict:
-    """How many tracked frames the silhouettes refined (tip, centreline), and the medians of
+    """How many tracked frames the silhouettes refined (tip, centerline), and the medians of
     their misfits (px): a run whose frames fall back to the carved fit shows it here."""
     ok = [v for v in vision if v.status == "ok"]
     out: dict = {"frames_ok": len(ok)}
-    for what in ("tip", "centreline"):
+    for what in ("tip", "centerline"):
         rms = [
             v.metrics[f"{what}_refine_rms_px"] for v in ok if f"{what}_refine_rms_px" in v.metrics
         ]

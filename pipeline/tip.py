@@ -316,8 +316,8 @@ def refine_tip(
     the last gate (module docstring); ``fit_dilation``: fit each view's dilation (off);
     ``triangulate_disagreement``: triangulate the tip when the views disagree. ``gate_settle_m``: a gate is narrowed once
     the Gauss-Newton step falls below it (or after 4 iterations at it).
-    ``occluders_world``: centreline points (K, 3) m of body parts that may cross the magnet's
-    image (e.g. the refined body of :mod:`pipeline.centreline`, up to ~a magnet radius before
+    ``occluders_world``: centerline points (K, 3) m of body parts that may cross the magnet's
+    image (e.g. the refined body of :mod:`pipeline.centerline`, up to ~a magnet radius before
     the magnet); outline points within the body's image half-width + 2 px of their image are
     the body's, not the magnet's, and are not used.
     Example: ``refine_tip(fit, silhouettes.masks, rig.cameras, recording.catheter).tip_world``.

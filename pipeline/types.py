@@ -127,7 +127,7 @@ class LinkFit:
     tip_alpha_rad: float
     residual_rms_m: float = float("nan")
     curvature_breaks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-    # Dense centreline (M, 3) m the joints were placed on, its length, and the automatically
+    # Dense centerline (M, 3) m the joints were placed on, its length, and the automatically
     # found curvature segments: break positions (arc length from the base, m) and the curvature
     # of each segment (1/m, one more than breaks). ``curvature_breaks`` holds the joint indices
     # nearest to the breaks.
@@ -177,7 +177,7 @@ class VisionOutput:
     fit: LinkFit | None = None
     cloud_world: np.ndarray | None = None  # filtered cloud, float32 (N, 3) m
     tip_refined_world: np.ndarray | None = None  # the silhouettes' tip (pipeline/tip.py)
-    # the centreline refined against the silhouettes (pipeline/centreline.py), if any
+    # the centerline refined against the silhouettes (pipeline/centerline.py), if any
     centerline_refined_world: np.ndarray | None = None
     truth_tip_world: np.ndarray | None = None
     truth_centerline_world: np.ndarray | None = None

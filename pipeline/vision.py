@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 
 from pipeline.carving import Grid, carve
-from pipeline.centreline import CentrelineRefinement, refine_centreline
+from pipeline.centerline import CenterlineRefinement, refine_centerline
 from pipeline.config import Config, FittingConfig
 from pipeline.filtering import filter_cloud
-from pipeline.fitting import fit_links, linkfit_from_centreline, linkfit_from_joints, with_tip
+from pipeline.fitting import fit_links, linkfit_from_centerline, linkfit_from_joints, with_tip
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.quality import Assessment, assess
@@ -55,7 +55,7 @@ class Refinement:
 
     fit: LinkFit
     tip: TipRefinement | None = None
-    centreline: CentrelineRefinement | None = None
+    centerline: CenterlineRefinement | None = None
     reasons: tuple[str, ...] = ()  # why a refinement was not made
 
 
@@ -152,12 +152,12 @@ class VisionChain:
         catheter's magnet is not seen by the probe, so its dimensions do not apply."""
         return fit_links(centres, fitting or self.config.fitting, self.T_world_base)
 
-    def fit_centreline(
-        self, centreline_world: np.ndarray, fitting: FittingConfig | None = None
+    def fit_centerline(
+        self, centerline_world: np.ndarray, fitting: FittingConfig | None = None
     ) -> LinkFit:
-        """The chain placed on a centreline (N, 3) m, as after a centreline refinement."""
-        return linkfit_from_centreline(
-            centreline_world, fitting or self.config.fitting, self.T_world_base
+        """The chain placed on a centerline (N, 3) m, as after a centerline refinement."""
+        return linkfit_from_centerline(
+            centerline_world, fitting or self.config.fitting, self.T_world_base
         )
 
     def assess(
@@ -187,8 +187,8 @@ class VisionChain:
         timer: StageTimer | None = None,
     ) -> Refinement:
         """The fit refined from the silhouettes as ``[fitting] refine_tip`` and
-        ``refine_centreline`` ask: the magnet's pose (pipeline/tip.py), then the body's
-        centreline joined to it (pipeline/centreline.py), then the chain placed on it.
+        ``refine_centerline`` ask: the magnet's pose (pipeline/tip.py), then the body's
+        centerline joined to it (pipeline/centerline.py), then the chain placed on it.
 
         The carved cloud is limited by its voxels and the two-view phantom, the silhouettes by
         a pixel (~0.07 mm). What the silhouettes do not support keeps the carved fit and says
@@ -206,25 +206,25 @@ class VisionChain:
             except ValueError as e:
                 tip_error = f"tip not refined: {e}"
         refined = fit
-        if fc.refine_centreline and fit.centerline_world is not None:
+        if fc.refine_centerline and fit.centerline_world is not None:
             try:
-                with timer("centreline"):
+                with timer("centerline"):
                     if tip_error is not None:
                         # the carved fit's magnet can start the outline fit too far off (its
                         # axis is the body's end tangent, which the phantom bends), and another
                         # part of the body may cross the magnet's outline: refine the body
                         # first, restart the magnet from its end, off the body's image
-                        cl = refine_centreline(fit.centerline_world, masks, cameras, cat)
+                        cl = refine_centerline(fit.centerline_world, masks, cameras, cat)
                         try:
                             tip, tip_error = _tip_off_the_body(masks, cameras, cat, cl), None
                         except ValueError as e:
                             tip_error += f"; nor off the body: {e}"
                     start = fit.centerline_world if cl is None else cl.centerline_world
                     magnet = None if tip is None else (tip.tip_world, tip.direction_world)
-                    cl = refine_centreline(start, masks, cameras, cat, magnet=magnet)
-                    refined = self.fit_centreline(cl.centerline_world, fc)
+                    cl = refine_centerline(start, masks, cameras, cat, magnet=magnet)
+                    refined = self.fit_centerline(cl.centerline_world, fc)
             except ValueError as e:
-                cl, cl_error = None, f"centreline not refined: {e}"
+                cl, cl_error = None, f"centerline not refined: {e}"
         if cl is None and tip is not None:
             refined = self.with_tip(fit, tip.tip_world)
         reasons = tuple(r for r in (tip_error, cl_error) if r is not None)
@@ -301,7 +301,7 @@ class VisionChain:
         if any(_touches_box(sil.masks[c], tr.boxes[c]) for c in self.cameras):
             return None  # the catheter reaches the box's edge: search the whole image
         ref = self.refine(tr.fit, sil.masks, timer=timer)
-        if ref.reasons or ref.centreline is None:
+        if ref.reasons or ref.centerline is None:
             return None
         with timer("quality"):
             judged = self.assess(ref.fit, sil, ())
@@ -320,7 +320,7 @@ class VisionChain:
         """Keep a good frame's shape and boxes for the next frame's warm start."""
         if not self.config.tracking.warm_start:
             return
-        if out.quality != "ok" or sil is None or ref is None or ref.centreline is None:
+        if out.quality != "ok" or sil is None or ref is None or ref.centerline is None:
             self._track = None
             return
         m = self.config.tracking.roi_margin_px
@@ -435,13 +435,13 @@ def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -
     if sil is not None:
         metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
     tip = None if ref is None else ref.tip
-    cl = None if ref is None else ref.centreline
+    cl = None if ref is None else ref.centerline
     if tip is not None:
         metrics["tip_refine_rms_px"] = float(max(tip.rms_px.values()))
         metrics["tip_refine_shift_mm"] = float(tip.shift_m * 1e3)
     if cl is not None:
-        metrics["centreline_refine_rms_px"] = float(max(cl.rms_px.values()))
-        metrics["centreline_refine_shift_mm"] = float(cl.shift_rms_m * 1e3)
+        metrics["centerline_refine_rms_px"] = float(max(cl.rms_px.values()))
+        metrics["centerline_refine_shift_mm"] = float(cl.shift_rms_m * 1e3)
     return VisionOutput(
         index=frame.index,
         t_ns=frame.t_ns,
@@ -473,7 +473,7 @@ def _tip_cov(tip: TipRefinement | None, fit: LinkFit) -> np.ndarray | None:
     return np.asarray(cov, dtype=np.float64)
 
 
-def _tip_off_the_body(masks, cameras, cat, cl: CentrelineRefinement) -> TipRefinement:
+def _tip_off_the_body(masks, cameras, cat, cl: CenterlineRefinement) -> TipRefinement:
     """The magnet's pose fitted from the refined body's end (the magnet continues its
     tangent), without the outline points on the body's image (all but its last stretch, which
     joins the magnet and is handled by pipeline/tip.py). Raises ValueError as refine_tip."""

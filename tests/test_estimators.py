@@ -99,7 +99,7 @@ def test_identify_writes_the_compliance_a_run_writes(helix, tmp_path):
             assert from_identify["meta"][key] == value, key
 
 
-def test_identify_from_the_true_centreline_keeps_the_frame_rate(helix, tmp_path):
+def test_identify_from_the_true_centerline_keeps_the_frame_rate(helix, tmp_path):
     """--source truth goes through the same identification: the recording's rate is kept."""
     out = tmp_path / "truth.yaml"
     res = CliRunner().invoke(

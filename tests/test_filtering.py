@@ -155,7 +155,7 @@ def catheter_like(scene):
 def test_real_carving_of_the_rig_views(kappa_per_m, body_kept_min, magnet_kept_min):
     """Masks of a known catheter in the rig's two cameras, carved by the C++ carver. At 25 1/m
     (63 deg) and at 65 1/m (164 deg, where the returning branch's strips cross the first
-    branch's and carve ghost blocks attached to the body) the tracked centreline trims the
+    branch's and carve ghost blocks attached to the body) the tracked centerline trims the
     body's phantom to well under half of what the geodesic slab medians left, keeps the true
     body's voxels, and trims the magnet's phantom at the cost of some of its true voxels (its
     axis is continued from the body's end tangent; see the module docstring)."""
@@ -177,7 +177,7 @@ def test_real_carving_of_the_rig_views(kappa_per_m, body_kept_min, magnet_kept_m
 
     out = filter_cloud(carved, FilteringConfig(), T_world_base=T_WB, catheter=cat)
     geo = filter_cloud(
-        carved, FilteringConfig(centreline_method="geodesic"), T_world_base=T_WB, catheter=cat
+        carved, FilteringConfig(centerline_method="geodesic"), T_world_base=T_WB, catheter=cat
     )
     # voxel coordinates rounded from the points give the carver's components
     bare = filter_cloud(Cloud(P, 5e-4), FilteringConfig(), T_world_base=T_WB, catheter=cat)
@@ -194,10 +194,10 @@ def test_real_carving_of_the_rig_views(kappa_per_m, body_kept_min, magnet_kept_m
 @pytest.mark.parametrize("bend_deg,azimuth_deg", [(30.0, 0.0), (100.0, 40.0), (170.0, 75.0)])
 @pytest.mark.parametrize("sections", [True, False])
 def test_compiled_track_matches_numpy_reference(bend_deg, azimuth_deg, sections):
-    # filter_cloud runs the numba track; the NumPy/cKDTree one (_track_centreline) is its
+    # filter_cloud runs the numba track; the NumPy/cKDTree one (_track_centerline) is its
     # reference: the same centres on two-view hulls with ghost volume in the bend and stray
     # points, with the clean-section test and magnet sections or the kernel alone
-    from pipeline.filtering import _track_centreline, _track_centreline_fast
+    from pipeline.filtering import _track_centerline, _track_centerline_fast
 
     cat = bigmag_catheter()
     _s, _C, H = two_view_hull(bend_deg, azimuth_deg, cat)
@@ -217,20 +217,20 @@ def test_compiled_track_matches_numpy_reference(bend_deg, azimuth_deg, sections)
         (r_body + VOXEL / 2) * math.sqrt(2) + 2 * VOXEL if sections else 0.0,
         (max(r_mag, r_body) + VOXEL / 2) * math.sqrt(2) + 2 * VOXEL if sections else 0.0,
     )
-    ref = _track_centreline(*args)
-    got = _track_centreline_fast(*args)
+    ref = _track_centerline(*args)
+    got = _track_centerline_fast(*args)
     assert ref is not None and ref.shape[0] >= 20
     assert got is not None and got.shape == ref.shape
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 def test_compiled_track_none_without_points_at_the_base():
-    from pipeline.filtering import _track_centreline, _track_centreline_fast
+    from pipeline.filtering import _track_centerline, _track_centerline_fast
 
     P = np.random.default_rng(1).normal(0.03, 1e-3, (200, 3))
     args = (P, np.zeros(3), np.array([1.0, 0, 0]), 1e-3, 1.4e-3, 0.35, 0.045, 0.05, 2e-3, 4e-3)
-    assert _track_centreline(*args) is None
-    assert _track_centreline_fast(*args) is None
+    assert _track_centerline(*args) is None
+    assert _track_centerline_fast(*args) is None
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -42,7 +42,7 @@ def planar_centerline(segments, plane_deg=0.0, ds=2e-5):
 
 
 def tube_cloud(s, C, radius_fn, spacing, seed=0):
-    """Jittered grid points inside a tube around centreline C (flat end caps): a carved-like cloud."""
+    """Jittered grid points inside a tube around centerline C (flat end caps): a carved-like cloud."""
     rng = np.random.default_rng(seed)
     lo, hi = C.min(0) - 4e-3, C.max(0) + 4e-3
     G = np.stack(
@@ -113,7 +113,7 @@ def test_a1_sixty_degree_arc_radius_from_all_joints():
     assert rel_err_pct(1 / fit.curvature_global_per_m, R) <= 0.5
     # thesis Tab. 3.1: triples up to 10% off
     assert np.max(np.abs(1 / fit.curvature_triple_per_m - R)) / R <= 0.10
-    # joints lie on the true centreline, base and tip at its ends, and the chain has the body's length
+    # joints lie on the true centerline, base and tip at its ends, and the chain has the body's length
     d, _ = cKDTree(C).query(fit.joints_world)
     assert d.max() <= 1.5e-4
     assert np.linalg.norm(fit.joints_world[0] - C[0]) <= 2e-4
@@ -127,17 +127,17 @@ def test_a1_sixty_degree_arc_radius_from_all_joints():
 
 
 def test_a2_radius_over_bends():
-    errs_joints, errs_centreline = [], []
+    errs_joints, errs_centerline = [], []
     for i, bend_deg in enumerate((20.0, 90.0, 180.0)):
         _s, _C, P = arc_cloud(bend_deg, plane_deg=70.0, seed=2 + i)
         fit = fit_links(P, FittingConfig(n_links=7), T_WB)
         R = L_M / np.radians(bend_deg)
         errs_joints.append(rel_err_pct(1 / fit.curvature_global_per_m, R))
-        # the dense centreline is found to be a single arc
+        # the dense centerline is found to be a single arc
         assert fit.segment_curvature_per_m.size == 1
-        errs_centreline.append(rel_err_pct(fit.segment_curvature_per_m[0], 1 / R))
+        errs_centerline.append(rel_err_pct(fit.segment_curvature_per_m[0], 1 / R))
     # issue target: mean radius error <= 0.5% (thesis 1.2 +/- 0.86% over 10..60 deg)
-    assert np.mean(errs_centreline) <= 0.5, errs_centreline
+    assert np.mean(errs_centerline) <= 0.5, errs_centerline
     assert np.max(errs_joints) <= 1.0, errs_joints
 
 
@@ -160,7 +160,7 @@ def test_a3_two_curvatures_found_without_a_person():
     P = tube_cloud(s, C, lambda s: np.full_like(s, R_BODY), 3e-4, seed=5)
     fit = fit_links(P, FittingConfig(n_links=19), T_WB)
     assert fit.break_s_m.size == 2
-    # located to within the centreline's smoothing half-width (3 mm)
+    # located to within the centerline's smoothing half-width (3 mm)
     assert np.allclose(fit.break_s_m, [0.015, 0.030], atol=3e-3)
     assert abs(fit.segment_curvature_per_m[0]) <= 3.0
     assert abs(fit.segment_curvature_per_m[1] - 100.0) <= 3.0
@@ -282,8 +282,8 @@ def test_compiled_projection_matches_kdtree_reference(seed):
     # fit_links projects with the pruned compiled search; the cKDTree one (project_reference) is its
     # reference: the same nearest sample for every point, the same arc length and distance,
     # on helices whose turns come back near each other (the bound must not skip a turn)
-    from pipeline.fitting.centreline_fit import project
-    from pipeline.fitting.centreline_reference import project_reference
+    from pipeline.fitting.centerline_fit import project
+    from pipeline.fitting.centerline_reference import project_reference
     from pipeline.fitting.march import densify
 
     rng = np.random.default_rng(seed)
@@ -307,8 +307,8 @@ def test_compiled_local_quadratic_matches_numpy_reference(seed):
     # fit_links' local quadratic fit, compiled, against the NumPy one (one weight matrix):
     # the same fit to rounding on a noisy bent tube whose arc lengths run past both ends of
     # the knot range
-    from pipeline.fitting.centreline_fit import local_quadratic
-    from pipeline.fitting.centreline_reference import local_quadratic_reference
+    from pipeline.fitting.centerline_fit import local_quadratic
+    from pipeline.fitting.centerline_reference import local_quadratic_reference
 
     s, C = planar_centerline([(0.02, 0.0), (0.03, 40.0)], plane_deg=30.0)
     P = tube_cloud(s, C, lambda s: np.full_like(s, R_BODY), 3e-4, seed=seed)
@@ -331,7 +331,7 @@ def test_compiled_local_quadratic_matches_numpy_reference(seed):
 def test_compiled_group_median_equals_lexsort_reference():
     # the per-knot upper median of the fitter's trimming, compiled, against the lexsort one:
     # equal values with ties (grid-quantised distances) and empty groups
-    from pipeline.fitting.centreline_reference import group_upper_median_reference
+    from pipeline.fitting.centerline_reference import group_upper_median_reference
     from pipeline.fitting.kernels import group_upper_median_nb
 
     rng = np.random.default_rng(4)
@@ -385,7 +385,7 @@ def test_compiled_piecewise_linear_equals_numpy_reference():
 
 def test_compiled_end_offsets_match_numpy_reference():
     # step 4a of fit_links (the ends' lateral offsets), compiled, against the NumPy one
-    from pipeline.fitting.centreline_reference import end_offsets_reference
+    from pipeline.fitting.centerline_reference import end_offsets_reference
     from pipeline.fitting.kernels import end_offsets_nb
 
     rng = np.random.default_rng(5)

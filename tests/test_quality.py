@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import QualityConfig
-from pipeline.fitting import linkfit_from_centreline
+from pipeline.fitting import linkfit_from_centerline
 from pipeline.quality import assess, reprojection
 from pipeline.recording import open_recording
 
@@ -26,7 +26,7 @@ def scene():
 
 
 def _fit(rec, C):
-    return linkfit_from_centreline(np.asarray(C, float), None, rec.T_world_base)
+    return linkfit_from_centerline(np.asarray(C, float), None, rec.T_world_base)
 
 
 def _judge(rec, C, masks, reasons=()):
@@ -62,7 +62,7 @@ def test_a_stub_fitted_to_part_of_the_catheter_is_suspect(scene):
 
 def test_a_shape_beside_the_catheter_is_suspect(scene):
     rec, C, masks = scene
-    a = _judge(rec, np.asarray(C) + [0.0, 0.0, 0.003], masks)  # 3 mm up: off both masks
+    a = _judge(rec, np.asarray(C) + np.array([0.0, 0.0, 0.003]), masks)  # 3 mm up: off both masks
     assert a.quality == "suspect"
     assert "from the known base" in a.reason and "off the mask" in a.reason
 
@@ -116,6 +116,6 @@ def test_reprojection_of_a_shape_outside_the_image_is_off_the_mask(scene):
     rec, C, masks = scene
     cam = next(iter(masks))
     on, _ = reprojection(
-        np.asarray(C) + [1.0, 0, 0], rec.catheter, rec.rig.cameras[cam], masks[cam], 3.0
+        np.asarray(C) + np.array([1.0, 0, 0]), rec.catheter, rec.rig.cameras[cam], masks[cam], 3.0
     )
     assert on == 0.0

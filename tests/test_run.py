@@ -56,12 +56,12 @@ def test_run_folder_holds_results_summary_config_and_mcap(recording, tmp_path):
         ch.topic: s.statistics.channel_message_counts.get(cid, 0) for cid, ch in s.channels.items()
     }
     assert counts.get("/fit/tip_refined") == n
-    assert counts.get("/fit/centreline_refined") == n
+    assert counts.get("/fit/centerline_refined") == n
     refined = summary["refined"]
-    assert refined["frames_ok"] == refined["tip"] == refined["centreline"] == n
+    assert refined["frames_ok"] == refined["tip"] == refined["centerline"] == n
     # segmented masks of a synthetic helix: the midlines fit to ~0.03 px, crack points to the
     # magnet's outline to ~0.3 px (the refusal bounds are 1 px and 0.6 px)
-    assert 0 < refined["centreline_rms_px_median"] < 0.2
+    assert 0 < refined["centerline_rms_px_median"] < 0.2
     assert 0 < refined["tip_rms_px_median"] < 0.45
 
 
@@ -222,10 +222,10 @@ def test_prefetched_frames_keep_order_errors_and_stop():
     assert len(pulled) <= 3 + 2 + 1  # read ahead by at most the queue and one in hand
 
 
-def test_the_chain_sits_on_the_silhouette_refined_centreline(recording):
-    """The run's link fit is placed on the centreline refined from the silhouettes: on the
-    helix frames its joints are within 0.03 mm of the true centreline (measured 0.007 mm), and
-    at least three times closer than the carved cloud's own fit ([fitting] refine_centreline =
+def test_the_chain_sits_on_the_silhouette_refined_centerline(recording):
+    """The run's link fit is placed on the centerline refined from the silhouettes: on the
+    helix frames its joints are within 0.03 mm of the true centerline (measured 0.007 mm), and
+    at least three times closer than the carved cloud's own fit ([fitting] refine_centerline =
     false; measured 0.11 mm)."""
     from scipy.spatial import cKDTree
 
@@ -246,7 +246,7 @@ def test_the_chain_sits_on_the_silhouette_refined_centreline(recording):
     refined, e_ref = joint_errors(_config())
     assert all(v.centerline_refined_world is not None for v in refined)
     cfg = _config()
-    cfg.fitting.refine_centreline = False
+    cfg.fitting.refine_centerline = False
     carved, e_carved = joint_errors(cfg)
     assert all(v.centerline_refined_world is None for v in carved)
     print(

@@ -22,7 +22,7 @@ def rig() -> Rig:
 
 
 def _arc(kappa: float, length: float, plane_angle: float, n: int = 401):
-    """Constant-curvature centreline from the origin along world +x (kappa = 0: straight)."""
+    """Constant-curvature centerline from the origin along world +x (kappa = 0: straight)."""
     s = np.linspace(0.0, length, n)
     normal = np.array([0.0, np.cos(plane_angle), np.sin(plane_angle)])
     if kappa == 0:

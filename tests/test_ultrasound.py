@@ -1,4 +1,4 @@
-"""Ultrasound sweep: slice centres against the true centreline (thesis §2.6.5, Tab. 3.6)."""
+"""Ultrasound sweep: slice centres against the true centerline (thesis §2.6.5, Tab. 3.6)."""
 
 from __future__ import annotations
 
@@ -120,7 +120,7 @@ def test_magnet_and_strays_are_not_body_centres():
     assert np.array_equal(sw.sections_kept > 0, np.isin(sw.slice_t_ns, sw.centres.t_ns))
     # the body is covered up to the magnet (x of the body's end)
     assert sw.centres.points_world[:, 0].max() >= body[-1, 0] - 2e-3
-    # B3's measure: the link fitter on the centres, radius of its centreline over the body
+    # B3's measure: the link fitter on the centres, radius of its centerline over the body
     fit_cfg = FittingConfig(march_step_m=0.005, magnet_length_m=0.0)
     fit = fit_links(sw.centres, fit_cfg, T_WB)
     Cf = fit.centerline_world

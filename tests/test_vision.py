@@ -22,8 +22,8 @@ STAGE_CALLS = {
     "filter_cloud",
     "fit_links",
     "refine_tip",
-    "refine_centreline",
-    "linkfit_from_centreline",
+    "refine_centerline",
+    "linkfit_from_centerline",
     "with_tip",
 }
 CALLERS = [

@@ -5,13 +5,13 @@ The package, by what its modules hold:
 - :mod:`~pipeline.fitting.cloud_fit`: :func:`fit_links`, the robust cloud fitter, cut along its
   steps into the modules below;
 - :mod:`~pipeline.fitting.march`: step 1 (base origin) and step 2 (the thesis' coarse march);
-- :mod:`~pipeline.fitting.centreline_fit`: steps 3 and 4, the centreline measured from the
+- :mod:`~pipeline.fitting.centerline_fit`: steps 3 and 4, the centerline measured from the
   points (projection, local quadratic fit, trimming, ends), and the ends' offsets (4a);
   :mod:`~pipeline.fitting.ends` the end detection from the point count per unit length;
 - :mod:`~pipeline.fitting.magnet`: step 4b, the magnet joined to the body;
 - :mod:`~pipeline.fitting.linkfit`: step 5 and the :class:`~pipeline.types.LinkFit` builders
-  (from joints, from a centreline, with a better tip) and the joints' moving average;
-- :mod:`~pipeline.fitting.segments`: pieces of constant curvature along a centreline;
+  (from joints, from a centerline, with a better tip) and the joints' moving average;
+- :mod:`~pipeline.fitting.segments`: pieces of constant curvature along a centerline;
 - :mod:`~pipeline.fitting.geometry`: circles through points, tip parameters, the default base;
 - :mod:`~pipeline.fitting.thesis`: the thesis' fitter as published, for comparison;
 - :mod:`~pipeline.fitting.kernels`: the compiled (numba) kernels; their NumPy references, which
@@ -20,7 +20,7 @@ The package, by what its modules hold:
 Curvature: circles through joint triples (thesis .2.2, computed as Menger curvature so that
 straight triples give 0 rather than an infinite radius), one circle fitted through all joints
 (plane by SVD, algebraic then geometric circle fit), and an automatic segmentation of the
-centreline's turning angle into pieces of constant curvature. Tip parameters x, d, alpha follow
+centerline's turning angle into pieces of constant curvature. Tip parameters x, d, alpha follow
 the thesis' Fig. 2.10.
 """
 
@@ -34,7 +34,7 @@ from pipeline.fitting.geometry import (
 )
 from pipeline.fitting.linkfit import (
     JointMovingAverage,
-    linkfit_from_centreline,
+    linkfit_from_centerline,
     linkfit_from_joints,
     moving_average,
     with_tip,
@@ -50,7 +50,7 @@ __all__ = [
     "fit_circle",
     "fit_links",
     "fit_links_thesis",
-    "linkfit_from_centreline",
+    "linkfit_from_centerline",
     "linkfit_from_joints",
     "menger_curvature",
     "moving_average",

@@ -14,10 +14,10 @@ point used once. Published that way it has three systematic errors this fitter r
    tip (the magnet, with its larger radius) is never located itself.
 
 ``method="robust"`` (default) keeps the algorithm's structure as a coarse march
-(:mod:`pipeline.fitting.march`) and then measures the centreline itself
-(:mod:`pipeline.fitting.centreline_fit`), joins the magnet (:mod:`pipeline.fitting.magnet`)
-and places the joints on that centreline at equal arc length
-(:func:`~pipeline.fitting.linkfit.linkfit_from_centreline`), so the rigid-link chain starts at
+(:mod:`pipeline.fitting.march`) and then measures the centerline itself
+(:mod:`pipeline.fitting.centerline_fit`), joins the magnet (:mod:`pipeline.fitting.magnet`)
+and places the joints on that centerline at equal arc length
+(:func:`~pipeline.fitting.linkfit.linkfit_from_centerline`), so the rigid-link chain starts at
 the base and ends at the tip. ``method="thesis"`` is the published algorithm
 (:mod:`pipeline.fitting.thesis`).
 
@@ -37,14 +37,14 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.config import FittingConfig
-from pipeline.fitting.centreline_fit import (
-    centreline_ends,
+from pipeline.fitting.centerline_fit import (
+    centerline_ends,
     end_offsets,
-    final_centreline,
+    final_centerline,
     trimmed_arc_lengths,
 )
 from pipeline.fitting.geometry import check_T
-from pipeline.fitting.linkfit import linkfit_from_centreline
+from pipeline.fitting.linkfit import linkfit_from_centerline
 from pipeline.fitting.magnet import join_magnet
 from pipeline.fitting.march import base_origin, coarse_march
 from pipeline.fitting.thesis import fit_links_thesis
@@ -73,21 +73,21 @@ def fit_links(
     base = base_origin(P, T, cfg)
     # 2. Coarse march: the thesis' structure, with an SVD line and trimming.
     chain = coarse_march(P, base, T, cfg, catheter)
-    # 3. Centreline: arc-length coordinates, local quadratic regression, trimming; twice.
+    # 3. Centerline: arc-length coordinates, local quadratic regression, trimming; twice.
     arc = trimmed_arc_lengths(P, chain, voxel, cfg, catheter)
-    # 4. Ends from the point count per unit arc length; final centreline between them.
+    # 4. Ends from the point count per unit arc length; final centerline between them.
     known_base = T[:3, 3] if cfg.base == "known" else None
-    ends = centreline_ends(arc, P.shape[0], voxel, known_base, cfg, catheter)
+    ends = centerline_ends(arc, P.shape[0], voxel, known_base, cfg, catheter)
     sk, Pk = arc.s[arc.keep], P[arc.keep]
-    knots, C, D, h = final_centreline(sk, Pk, ends, cfg, catheter)
+    knots, C, D, h = final_centerline(sk, Pk, ends, cfg, catheter)
     # 4a. The ends' lateral offsets from their own points.
     C = end_offsets(sk, Pk, knots, C, D, ends, h, cfg.min_points)
-    # 4b. The magnet, a rigid cylinder wider than the body, joined to the body's centreline.
+    # 4b. The magnet, a rigid cylinder wider than the body, joined to the body's centerline.
     C = join_magnet(P, arc.s, arc.keep, knots, C, D, ends, cfg, catheter)
     if cfg.base == "known":
         C[0] = T[:3, 3]
-    # 5. Joints at equal arc length on the centreline.
-    return linkfit_from_centreline(C, cfg, T, bandwidth_m=h)
+    # 5. Joints at equal arc length on the centerline.
+    return linkfit_from_centerline(C, cfg, T, bandwidth_m=h)
 
 
 def points_of(cloud: Cloud | np.ndarray, min_points: int) -> tuple[np.ndarray, float]:

@@ -232,7 +232,7 @@ def _run_bounds(X, B):
 
 @njit(cache=True)
 def group_upper_median_nb(g, d, n):
-    """:func:`~pipeline.fitting.centreline_reference.group_upper_median_reference` by a counting sort into groups and a sort of each group:
+    """:func:`~pipeline.fitting.centerline_reference.group_upper_median_reference` by a counting sort into groups and a sort of each group:
     the same values (a rank's value does not depend on how ties are ordered)."""
     counts = np.zeros(n, dtype=np.int64)
     for i in range(g.size):
@@ -340,7 +340,7 @@ def dp_passes_nb(x, y, m_max, min_len):
 
 @njit(cache=True)
 def lq_windows_nb(s, P, knots, h):
-    """The windows of the local quadratic fit (:mod:`pipeline.fitting.centreline_fit`): per
+    """The windows of the local quadratic fit (:mod:`pipeline.fitting.centerline_fit`): per
     knot, the tricube weights (1 - |u|^3)^3 of u = (s - knot) / h at every point's own arc
     length (``s`` sorted ascending, ``P`` in its order), their moments and the points'
     weighted sums, the conditioning test and the solve of the 3x3 normal equations. Returns
@@ -392,7 +392,7 @@ def lq_windows_nb(s, P, knots, h):
 
 @njit(cache=True)
 def lq_curve_nb(knots, beta, ok, step, h):
-    """Centreline and unit tangents at the knots from the windows' quadratics ``beta``
+    """Centerline and unit tangents at the knots from the windows' quadratics ``beta``
     (nk, power, axis) where ``ok`` (at least one): near the ends and where a window failed,
     the nearest two-sided window's polynomial, or an interpolation farther than a bandwidth
     from one."""
@@ -433,7 +433,7 @@ def lq_curve_nb(knots, beta, ok, step, h):
 
 @njit(cache=True)
 def end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
-    """:func:`~pipeline.fitting.centreline_reference.end_offsets_reference` compiled (the same selection; sums in another order)."""
+    """:func:`~pipeline.fitting.centerline_reference.end_offsets_reference` compiled (the same selection; sums in another order)."""
     C = C.copy()
     for end, sgn in ((s0, 1.0), (s1, -1.0)):
         near = (sgn * (sk - end) >= 0) & (sgn * (sk - end) <= h)
@@ -464,7 +464,7 @@ def end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
 
 @njit(cache=True)
 def knot_distances_nb(P, s, knots, C):
-    """Distances of the points to the centreline C at their arc length s (interpolated
+    """Distances of the points to the centerline C at their arc length s (interpolated
     between knots) and, per knot (the points with s up to it), their count and upper median
     (:func:`group_upper_median_nb`)."""
     n = s.size

@@ -1,4 +1,4 @@
-"""The rigid-link chain as a :class:`~pipeline.types.LinkFit`: from joints, from a centreline
+"""The rigid-link chain as a :class:`~pipeline.types.LinkFit`: from joints, from a centerline
 (joints at equal arc length, thesis §2.4), with a better tip, and the moving average of the
 joints of successive fits (thesis §2.6.2, eq. 2.3). Joint angles use the PRBM convention of
 :mod:`pipeline.kinematics` (the one place it is defined)."""
@@ -20,7 +20,7 @@ from pipeline.types import LinkFit
 
 def with_tip(fit: LinkFit, tip_world: np.ndarray, T_world_base: np.ndarray) -> LinkFit:
     """The fit with its last joint moved to a better tip estimate (e.g. from the silhouettes,
-    pipeline/tip.py); link directions, angles and tip parameters follow, the centreline stays."""
+    pipeline/tip.py); link directions, angles and tip parameters follow, the centerline stays."""
     J = np.array(fit.joints_world, dtype=np.float64)
     J[-1] = np.asarray(tip_world, dtype=np.float64).reshape(3)
     return linkfit_from_joints(
@@ -93,19 +93,19 @@ def linkfit_from_joints(
 # --------------------------------------------------------------------------- curvature breaks
 
 
-def linkfit_from_centreline(
+def linkfit_from_centerline(
     centerline_world: np.ndarray,
     config: FittingConfig | None = None,
     T_world_base: np.ndarray | None = None,
     *,
     bandwidth_m: float | None = None,
 ) -> LinkFit:
-    """The rigid-link chain of a centreline (K, 3) world m, base first: joints at equal arc
+    """The rigid-link chain of a centerline (K, 3) world m, base first: joints at equal arc
     length (``config.n_links`` or automatic), the chain's residual, curvature breaks.
 
-    ``bandwidth_m``: the smoothing half-width the centreline was made with (sets the shortest
+    ``bandwidth_m``: the smoothing half-width the centerline was made with (sets the shortest
     piece of constant curvature the break detector accepts); default ``config.bandwidth_m``.
-    Raises ValueError on a centreline that is not finite or has repeated points.
+    Raises ValueError on a centerline that is not finite or has repeated points.
     """
     cfg = config or FittingConfig()
     T = check_T(T_world_base)
@@ -121,14 +121,14 @@ def linkfit_from_centreline(
     u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     spline = CubicSpline(u, C, axis=0)
     S = float(u[-1])
-    # 5. Joints at equal arc length on the centreline.
+    # 5. Joints at equal arc length on the centerline.
     n = (
         _n_links_auto(spline, S, cfg.auto_tolerance_m, cfg.n_links_max)
         if cfg.n_links == "auto"
         else int(cfg.n_links)
     )
     J = spline(np.linspace(0.0, S, n + 1))
-    # model error of the chain: centreline samples against their link
+    # model error of the chain: centerline samples against their link
     i = np.minimum((u / S * n).astype(int), n - 1)
     a, b = J[i], J[i + 1]
     ab = b - a

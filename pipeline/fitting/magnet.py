@@ -1,5 +1,5 @@
 """Step 4b of :func:`pipeline.fitting.fit_links`: the magnet at the tip, a rigid cylinder wider
-than the body, joined to the body's centreline (the local fit would smear its wide end face)."""
+than the body, joined to the body's centerline (the local fit would smear its wide end face)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from pipeline.config import FittingConfig
-from pipeline.fitting.centreline_fit import Ends
+from pipeline.fitting.centerline_fit import Ends
 from pipeline.fitting.ends import ramp_end
 from pipeline.fitting.kernels import knot_distances_nb
 from pipeline.types import Catheter
@@ -24,7 +24,7 @@ def join_magnet(
     cfg: FittingConfig,
     catheter: Catheter | None,
 ) -> np.ndarray:
-    """The centreline ``C`` at ``knots`` with its last magnet length replaced by the magnet's
+    """The centerline ``C`` at ``knots`` with its last magnet length replaced by the magnet's
     axis: placed by its centroid (``cfg.magnet_fit == "centroid"``, a catheter with a magnet
     wider than the body), else fitted as a cylinder to its own points; ``C`` unchanged where
     no magnet is found. The magnet's length is the catheter's, or
@@ -33,13 +33,13 @@ def join_magnet(
     if (
         cfg.magnet_fit == "centroid"
         and catheter is not None
-        and Lm > 2 * cfg.centreline_step_m
+        and Lm > 2 * cfg.centerline_step_m
         and catheter.magnet_radius_m > 1.5 * catheter.body_radius_m
     ):
         joined = magnet_by_centroid(P[keep], s[keep], knots, C, catheter, cfg)
         if joined is not None:
             return joined
-    if Lm > 2 * cfg.centreline_step_m and ends.s1 - ends.s0 > 2 * Lm:
+    if Lm > 2 * cfg.centerline_step_m and ends.s1 - ends.s0 > 2 * Lm:
         return _magnet_as_cylinder(P, s, keep, knots, C, D, ends, Lm, cfg)
     return C
 
@@ -47,7 +47,7 @@ def join_magnet(
 def _magnet_as_cylinder(P, s, keep, knots, C, D, ends: Ends, Lm: float, cfg: FittingConfig):
     """The magnet's axis a line fit to its points and the tip where the points end along that
     axis (or one body length from the base with a known length), joined to the body's
-    centreline before the magnet."""
+    centerline before the magnet."""
     s1 = ends.s1
     m0 = s1 - Lm
     inm = keep & (s >= m0 + 0.15 * Lm) & (s <= s1 + cfg.end_margin_m)
@@ -77,14 +77,14 @@ def _magnet_as_cylinder(P, s, keep, knots, C, D, ends: Ends, Lm: float, cfg: Fit
         t_end = ramp_end(t, margin, window, low=False, span=min(3.0 * window, Lm - margin))
         tip = c_m + t_end * v_m
         base_m = tip - Lm * v_m
-    # the body's centreline up to the magnet's proximal end, then the magnet's axis
-    body = knots < m0 - 0.5 * cfg.centreline_step_m
-    n_m = max(2, int(np.ceil(Lm / cfg.centreline_step_m)) + 1)
+    # the body's centerline up to the magnet's proximal end, then the magnet's axis
+    body = knots < m0 - 0.5 * cfg.centerline_step_m
+    n_m = max(2, int(np.ceil(Lm / cfg.centerline_step_m)) + 1)
     return np.vstack([C[body], base_m + np.outer(np.linspace(0.0, Lm, n_m), v_m)])
 
 
 def magnet_by_centroid(P, s, knots, C, catheter: Catheter, cfg: FittingConfig) -> np.ndarray | None:
-    """Centreline whose last ``magnet_length_m`` is the magnet, placed by its centroid.
+    """Centerline whose last ``magnet_length_m`` is the magnet, placed by its centroid.
 
     Seen by two views, a cylinder wider than the body carves into a hull with a large phantom,
     but the hull of a centrally symmetric object seen along any directions is centrally
@@ -96,7 +96,7 @@ def magnet_by_centroid(P, s, knots, C, catheter: Catheter, cfg: FittingConfig) -
     Returns None where the magnet is not found (no wide end).
     """
     rb, rm, Lm = catheter.body_radius_m, catheter.magnet_radius_m, catheter.magnet_length_m
-    h, step = cfg.bandwidth_m, cfg.centreline_step_m
+    h, step = cfg.bandwidth_m, cfg.centerline_step_m
     d, counts, _ = knot_distances_nb(
         np.ascontiguousarray(P), np.ascontiguousarray(s), knots, np.ascontiguousarray(C)
     )
@@ -137,7 +137,7 @@ def magnet_by_centroid(P, s, knots, C, catheter: Catheter, cfg: FittingConfig) -
         c_m = (w @ P) / w.sum()
     face = c_m - 0.5 * Lm * v
     # the body up to s_ref, the continuation up to the face, then the magnet's axis; only what
-    # lies before the face, so the centreline never doubles back
+    # lies before the face, so the centerline never doubles back
     Cb = C[knots <= s_ref - 0.5 * step]
     tg = np.linspace(0.0, t_face, max(2, int(np.ceil(t_face / step)) + 1))[:-1, None]
     gap = (coef[0] * tg + coef[1]) * tg + coef[2]
@@ -189,7 +189,7 @@ def _magnet_start(s, d, knots, counts, rb: float, rm: float, Lm: float) -> float
 
 def resample(C: np.ndarray, step: float) -> np.ndarray:
     """The polyline C at equal arc length, about ``step`` apart (both ends kept): continuous in
-    its vertices, whose number and spacing a joined centreline does not keep from frame to
+    its vertices, whose number and spacing a joined centerline does not keep from frame to
     frame."""
     u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     keep = np.concatenate([[True], np.diff(u) > 1e-12])

@@ -81,7 +81,7 @@ def densify(V: np.ndarray, step: float, extend: float) -> tuple[np.ndarray, np.n
     V = np.vstack([V[:1], V[1:][keep]])
     seg, L = seg[keep], L[keep]
     if L.size == 0:
-        raise ValueError("the centreline has zero length")
+        raise ValueError("the centerline has zero length")
     T = seg / L[:, None]
     cum = np.concatenate([[0.0], np.cumsum(L)])
     s = np.arange(-extend, cum[-1] + extend + 0.5 * step, step)

@@ -1,4 +1,4 @@
-"""Pieces of constant curvature along a centreline: where the curvature changes (the thesis
+"""Pieces of constant curvature along a centerline: where the curvature changes (the thesis
 picked the joints by hand for protocol A3) and the curvature of each piece."""
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ def curvature_segments(
 
     The turning angle phi(s) of the tangent is piecewise linear for piecewise-constant
     curvature; the fewest pieces whose line fits reach ``tol_rad`` RMS are kept. The curvature
-    of a piece is a circle fit to its centreline samples away from the breaks (``margin_m``,
-    where the smoothing of the centreline blends the pieces), or the slope of phi for pieces
+    of a piece is a circle fit to its centerline samples away from the breaks (``margin_m``,
+    where the smoothing of the centerline blends the pieces), or the slope of phi for pieces
     that hardly turn.
     """
     C = np.asarray(centerline_world, dtype=np.float64)

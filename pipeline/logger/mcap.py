@@ -597,7 +597,7 @@ class McapLogger:
     ) -> None:
         """A chain of joints (n+1, 3) m: a line strip, a sphere per joint, an arrow at the tip.
 
-        Chains of more than ``MAX_JOINT_SPHERES`` points (a sampled centreline) get no spheres.
+        Chains of more than ``MAX_JOINT_SPHERES`` points (a sampled centerline) get no spheres.
 
         The values are stored as float64 (``foxglove.Point3``), so they read back exactly.
         """
@@ -626,7 +626,7 @@ class McapLogger:
                 color=c,
             )
             for p in J
-            # A link chain gets a sphere per joint; a dense centreline (truth, M ~ 100s of
+            # A link chain gets a sphere per joint; a dense centerline (truth, M ~ 100s of
             # samples) only its line: hundreds of spheres would bury the scene and the file.
             if len(J) <= MAX_JOINT_SPHERES
         ]

@@ -23,7 +23,11 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 from pipeline.logger.mcap import FIELD_TOPIC, RESULT_TOPIC
-from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, TIP_REFINED_TOPIC
+from pipeline.logger.topics import (
+    CENTERLINE_REFINED_TOPIC,
+    CENTERLINE_REFINED_TOPIC_V01,
+    TIP_REFINED_TOPIC,
+)
 
 
 class JsonDecoderFactory(_DecoderFactoryBase):
@@ -182,7 +186,7 @@ class ReplayFrame:
     extra: dict = field(default_factory=dict)  # the other /field keys (frames.csv extras)
     logged_result: dict | None = None  # the /result message as the run wrote it
     tip_refined_world: np.ndarray | None = None  # /fit/tip_refined: the silhouettes' tip
-    # /fit/centreline_refined: the centreline refined against the silhouettes
+    # /fit/centerline_refined: the centerline refined against the silhouettes
     centerline_refined_world: np.ndarray | None = None
 
 
@@ -200,7 +204,8 @@ def iter_replay_frames(
         cloud_topic,
         "/truth/shape",
         TIP_REFINED_TOPIC,
-        CENTRELINE_REFINED_TOPIC,
+        CENTERLINE_REFINED_TOPIC,
+        CENTERLINE_REFINED_TOPIC_V01,
     ]
     group: dict = {}
     group_t = None
@@ -221,8 +226,8 @@ def iter_replay_frames(
             group["cloud"] = decode_point_cloud(msg)
         elif topic == TIP_REFINED_TOPIC:
             group["tip_refined"] = np.array([msg["tip_x_m"], msg["tip_y_m"], msg["tip_z_m"]])
-        elif topic == CENTRELINE_REFINED_TOPIC:
-            group["centreline_refined"] = decode_shape(msg)
+        elif topic in (CENTERLINE_REFINED_TOPIC, CENTERLINE_REFINED_TOPIC_V01):
+            group["centerline_refined"] = decode_shape(msg)
         else:
             group["truth_shape"] = decode_shape(msg)
     if group_t is not None:
@@ -258,7 +263,7 @@ def _replay_frame(path, t: int, d: dict) -> ReplayFrame | None:
         extra=extra,
         logged_result=res,
         tip_refined_world=d.get("tip_refined"),
-        centerline_refined_world=d.get("centreline_refined"),
+        centerline_refined_world=d.get("centerline_refined"),
     )
 
 

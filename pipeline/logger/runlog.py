@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from pipeline.logger import Logger
-from pipeline.logger.topics import CENTRELINE_REFINED_TOPIC, SHAPE_COLORS, TIP_REFINED_TOPIC
+from pipeline.logger.topics import CENTERLINE_REFINED_TOPIC, SHAPE_COLORS, TIP_REFINED_TOPIC
 
 
 def versions() -> dict[str, str]:
@@ -167,10 +167,10 @@ def log_estimates(logger: Logger, v, r, *, cloud: bool = False) -> None:
         logger.scalars(TIP_REFINED_TOPIC, t, {"tip_x_m": x, "tip_y_m": y, "tip_z_m": z})
     if v.centerline_refined_world is not None:  # likewise (stored as float64: exact)
         logger.shape(
-            CENTRELINE_REFINED_TOPIC,
+            CENTERLINE_REFINED_TOPIC,
             t,
             v.centerline_refined_world,
-            color=SHAPE_COLORS[CENTRELINE_REFINED_TOPIC],
+            color=SHAPE_COLORS[CENTERLINE_REFINED_TOPIC],
         )
     if v.fit is not None:
         logger.shape("/fit/links", t, v.fit.joints_world, color=(0.1, 0.8, 0.2, 1.0))

@@ -22,9 +22,9 @@ FIT_LINKS = "/fit/links"
 PRBM_SHAPE = "/prbm/shape"
 OBSERVER_SHAPE = "/observer/shape"
 TRUTH_SHAPE = "/truth/shape"
-# the body's centreline refined from the silhouettes (pipeline/centreline.py); replay places
+# the body's centerline refined from the silhouettes (pipeline/centerline.py); replay places
 # the chain on it, as it has no images to recompute it from
-FIT_CENTRELINE = "/fit/centreline_refined"
+FIT_CENTERLINE = "/fit/centerline_refined"
 FIT_METRICS = "/fit/metrics"
 TIP = "/tip"
 TIMING = "/timing"
@@ -33,13 +33,13 @@ FIELD = "/field"
 RESULT = "/result"
 
 POINT_TOPICS = (CARVING_POINTS, FILTER_POINTS, ULTRASOUND_POINTS)
-SHAPE_TOPICS = (FIT_LINKS, FIT_CENTRELINE, PRBM_SHAPE, OBSERVER_SHAPE, TRUTH_SHAPE)
+SHAPE_TOPICS = (FIT_LINKS, FIT_CENTERLINE, PRBM_SHAPE, OBSERVER_SHAPE, TRUTH_SHAPE)
 SCALAR_TOPICS = (FIT_METRICS, TIP, TIMING)
 
 # Colours of the shape topics in the 3-D panel (RGBA in [0, 1]).
 SHAPE_COLORS: dict[str, tuple[float, float, float, float]] = {
     FIT_LINKS: (0.2, 0.6, 1.0, 1.0),
-    FIT_CENTRELINE: (0.1, 0.9, 0.9, 1.0),
+    FIT_CENTERLINE: (0.1, 0.9, 0.9, 1.0),
     PRBM_SHAPE: (1.0, 0.55, 0.1, 1.0),
     OBSERVER_SHAPE: (0.3, 0.85, 0.3, 1.0),
     TRUTH_SHAPE: (0.9, 0.9, 0.9, 0.8),
@@ -98,7 +98,7 @@ __all__ = [
     "CARVING_POINTS",
     "FIELD",
     "FILTER_POINTS",
-    "FIT_CENTRELINE",
+    "FIT_CENTERLINE",
     "FIT_LINKS",
     "FIT_METRICS",
     "LOG",
@@ -123,4 +123,6 @@ __all__ = [
 # The magnet tip refined from the silhouettes (pipeline/tip.py): an image-stage output that
 # replay, which has no images, reads back instead of recomputing.
 TIP_REFINED_TOPIC = "/fit/tip_refined"
-CENTRELINE_REFINED_TOPIC = FIT_CENTRELINE
+CENTERLINE_REFINED_TOPIC = FIT_CENTERLINE
+# the same topic in run MCAPs of cathtrack 0.1 (British spelling); replay reads both
+CENTERLINE_REFINED_TOPIC_V01 = "/fit/centreline_refined"

@@ -9,7 +9,7 @@ reader and writer share. ``recordings/README.md`` documents every key.
   images/background_{camera}.png          optional: the scene without the catheter
   recording.mcap                          instead of images/ and truth/masks/ PNGs, when
                                           recording.yaml says images_mcap: recording.mcap
-  truth.npz                               optional (synthetic): centreline, tip, acting field
+  truth.npz                               optional (synthetic): centerline, tip, acting field
   truth/masks/{frame:06d}_{camera}.png    optional: exact silhouettes, 1-bit PNG
 ```
 """

@@ -231,7 +231,7 @@ class RecordingWriter:
         )
 
     def set_truth_extra(self, s_m=None, **arrays) -> None:
-        """Arc lengths of the truth centreline nodes and further per-recording truth arrays
+        """Arc lengths of the truth centerline nodes and further per-recording truth arrays
         (per-frame arrays must have one row per frame, in frame order)."""
         if s_m is not None:
             self._s_m = np.asarray(s_m, dtype=np.float64)
@@ -284,7 +284,7 @@ class RecordingWriter:
             raise ValueError(f"truth given for some frames but not for {missing[:5]}")
         shapes = {self._truth[f][0].shape for f in frames}
         if len(shapes) != 1:
-            raise ValueError(f"truth centrelines differ in node count: {sorted(shapes)}")
+            raise ValueError(f"truth centerlines differ in node count: {sorted(shapes)}")
         arrays = {
             "frame": np.asarray(frames, np.int64),
             "centerline": np.stack([self._truth[f][0] for f in frames]),

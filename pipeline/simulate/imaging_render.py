@@ -63,7 +63,7 @@ class ImagingSequence:
     times_s: np.ndarray
 
     def shape_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(centreline (M, 3), unit tangents (M, 3)) in the world at time ``t_s``."""
+        """(centerline (M, 3), unit tangents (M, 3)) in the world at time ``t_s``."""
         cat = self.scene.catheter
         lb = cat.body_length_m
         k = math.radians(float(_bend_deg(t_s))) / lb

@@ -1,6 +1,6 @@
 """Camera renderer: the catheter's surface seen by each camera of a rig, and its exact silhouette.
 
-The catheter is a tube of radius ``body_radius_m`` along its centreline from the base (s = 0) to
+The catheter is a tube of radius ``body_radius_m`` along its centerline from the base (s = 0) to
 the magnet, and a rigid cylinder of radius ``magnet_radius_m`` (the ring magnet, thesis §2.1:
 6 mm wide) over the last ``magnet_length_m``. The tube is a chain of short straight cylinders
 with mitred joints (neighbours share the bisecting plane, so the chain is watertight) and end
@@ -107,7 +107,7 @@ class RenderedFrame:
 
 
 def _resample(centerline_world, s_m, tangents_world, s_new) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and unit tangents at arc lengths ``s_new`` along a centreline given at ``s_m``.
+    """Positions and unit tangents at arc lengths ``s_new`` along a centerline given at ``s_m``.
 
     Cubic Hermite with the rod's tangents when known (the solver's frames), else a cubic spline;
     either is exact to far below a pixel for a smooth rod sampled at ~1 mm.

@@ -57,7 +57,7 @@ GRAVITY_WORLD = np.array([0.0, 0.0, -9.81])
 DEFAULT_T_WORLD_BASE = np.array(
     [[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 )
-TRUTH_NODES = 101  # geometric scenarios: truth centreline every 0.5 mm
+TRUTH_NODES = 101  # geometric scenarios: truth centerline every 0.5 mm
 
 
 @dataclass(frozen=True)

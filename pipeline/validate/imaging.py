@@ -314,7 +314,7 @@ def calibration_bound(recording: Path, rows: list[dict]) -> dict | None:
 
 
 def _image_shift_px(true_rig, nominal, rec) -> float:
-    """RMS shift (px) of the truth centreline's image between the true and the nominal rig."""
+    """RMS shift (px) of the truth centerline's image between the true and the nominal rig."""
     C = np.asarray(rec.truth_arrays()["centerline"], np.float64).reshape(-1, 3)
     d = [true_rig.cameras[n].project(C) - nominal.cameras[n].project(C) for n in nominal.names]
     return float(np.sqrt(np.mean(np.sum(np.concatenate(d) ** 2, axis=1))))

@@ -302,7 +302,7 @@ def load_inputs(recording, config, vision: str = "pipeline", noise_rad: float = 
                 continue
             vtip[f] = fit.tip_world
             # The fitter's links need not be equal; the PRBM's chain has n links of L/n. The
-            # fit's dense centreline, resampled at k L/n, gives the angles in that chain.
+            # fit's dense centerline, resampled at k L/n, gives the angles in that chain.
             c = getattr(fit, "centerline_world", None)
             try:
                 vt[f] = fit.theta if c is None else theta_from_centerline(c, n, T, ell)

@@ -2,7 +2,7 @@
 
 Each protocol renders its scenario (cached in ``OUT/scenarios/<name>``), runs the vision stages
 on every frame exactly as the run loop composes them (segmentation -> C++ carving -> Open3D
-filtering -> link fitting -> tip and centreline refinement from the silhouettes, plus the
+filtering -> link fitting -> tip and centerline refinement from the silhouettes, plus the
 ultrasound sweep for B3) and compares with the truth the simulator wrote. The thesis worked on
 point clouds exported from CAD (A1, A2) or from its stereo system (A3); here every number comes
 from rendered images through the whole chain. A2's noise protocol adds the thesis' uniform
@@ -122,8 +122,8 @@ class _Protocol:
 def _tip_margin_m(trace: VisionTrace) -> float:
     """How much of the body before the magnet :func:`body_curvature` leaves out: the carved
     fit extrapolates the last 7.5 mm (the magnet's phantom reaches over it); the refined
-    centreline measures it up to where the magnet hides it, then joins the magnet."""
-    refined = trace.refinement is not None and trace.refinement.centreline is not None
+    centerline measures it up to where the magnet hides it, then joins the magnet."""
+    refined = trace.refinement is not None and trace.refinement.centerline is not None
     return 0.5e-3 if refined else 7.5e-3
 
 
@@ -136,7 +136,7 @@ def _arc_position(C: np.ndarray) -> np.ndarray:
 
 
 def body_curvature(fit, cat, margin_m: float = 1.5e-3, tip_margin_m: float = 7.5e-3) -> float:
-    """Curvature (1/m) of the fitted centreline over the flexible body (the magnet is straight).
+    """Curvature (1/m) of the fitted centerline over the flexible body (the magnet is straight).
 
     The last ``tip_margin_m`` before the magnet is left out: there the fitter continues the
     body by extrapolation, because the magnet's two-view phantom reaches over it.
@@ -277,7 +277,7 @@ def run_protocols(out: Path, config: Config, progress: bool = True) -> tuple[dic
         noise_clouds.append((tr.filtered, tr.fit, tr.silhouettes, f))
     res["A1_radius_global_err_pct"] = float(np.nanmean(np.abs(a1_glob)))
     res["A1_radius_triple_max_err_pct"] = float(np.nanmax(a1_tri))
-    res["A1_radius_centreline_err_pct"] = float(np.nanmean(np.abs(a1_cent)))
+    res["A1_radius_centerline_err_pct"] = float(np.nanmean(np.abs(a1_cent)))
     for k, v in ch.times.items():
         timing.setdefault(k, []).extend(v)
 
@@ -426,7 +426,7 @@ def _plots(out: Path, series: dict) -> list[str]:
     a2 = series.get("A2")
     if a2:
         fig, ax = plt.subplots(figsize=(6, 3.2))
-        ax.plot(a2["bend_deg"], a2["err_pct"], "o-", label="centreline circle (ours)")
+        ax.plot(a2["bend_deg"], a2["err_pct"], "o-", label="centerline circle (ours)")
         ax.plot(a2["bend_deg"], a2["err_joints_pct"], "s--", label="circle through joints")
         ax.axhspan(-0.5, 0.5, color="g", alpha=0.15, label="target ±0.5%")
         ax.set_xlabel("bend (deg)")
@@ -479,8 +479,8 @@ _NOISE_WHY = (
     "(tests/test_fitting.py)"
 )
 WHY = {
-    "A1_radius_global_err_pct": "the joints' circle; the refined centreline's own circle is "
-    "listed as A1_radius_centreline_err_pct",
+    "A1_radius_global_err_pct": "the joints' circle; the refined centerline's own circle is "
+    "listed as A1_radius_centerline_err_pct",
     "A2_radius_err_mean_pct": "the mean over 1-180 deg includes the 1 deg bend, whose body "
     "sagitta is 0.1 mm",
     "A2_noise_joint_shift_mm_10": _NOISE_WHY,
@@ -490,7 +490,7 @@ WHY = {
     "the noisy cloud's end",
     "A3_curv1_err_per_m": "the break detector's smoothing half-width near the breaks",
     "A3_curv2_err_per_m": "the break detector's smoothing half-width near the breaks",
-    "B3_radius_err_stereo_pct": "the refined centreline's circle over the body",
+    "B3_radius_err_stereo_pct": "the refined centerline's circle over the body",
     "B3_radius_err_ultrasound_pct": "the sweep slices the voxelised, tube-trimmed cloud, so each "
     "section holds a few voxels and near the bend's end the cuts are oblique",
     "tip_err_rms_mm": "frames where the magnet's pose could not be fitted to the silhouettes "
@@ -503,7 +503,7 @@ def report_markdown(res: dict, plots: list[str]) -> str:
         "# Vision validation (thesis protocols A1-A3, B2-B3)",
         "",
         "Rendered scenarios -> segmentation -> C++ carving -> Open3D filtering -> link fitter "
-        "-> tip and centreline refinement from the silhouettes (and the ultrasound sweep for "
+        "-> tip and centerline refinement from the silhouettes (and the ultrasound sweep for "
         "B3), compared with the simulator's truth. The thesis' numbers are from CAD point "
         "clouds (A1, A2, B2, B3) or its stereo system (A3). A2's noise keys: `_mm_*` the "
         "thesis' cloud noise for the cloud fitter alone, `_chain_mm_*` the same noisy clouds "

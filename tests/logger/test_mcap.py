@@ -369,7 +369,7 @@ def test_shapes_read_back_exactly_with_a_tip_arrow(run):
             assert sp.pose.orientation.w == 1.0
 
 
-def test_a_dense_centreline_is_a_line_without_spheres(tmp_path):
+def test_a_dense_centerline_is_a_line_without_spheres(tmp_path):
     cl = np.linspace([0.0, 0.0, 0.0], [0.05, 0.01, -0.02], 400)
     path = tmp_path / "cl.mcap"
     with McapLogger(path) as log:

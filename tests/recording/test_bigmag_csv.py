@@ -346,7 +346,7 @@ def test_export_of_a_simulated_recording(tmp_path):
         truth = a.truth.centerline_world
         assert np.abs(b.references[REFERENCE_NAME] - resample_polyline(truth, 11)).max() < 1e-9
         assert np.allclose(b.truth.tip_world, a.truth.tip_world)
-        # every voxel centre lies inside the tube around the truth centreline
+        # every voxel centre lies inside the tube around the truth centerline
         dense = resample_polyline(truth, 2000)
         d, _ = cKDTree(dense).query(b.cloud_world)
         assert d.max() <= src.catheter.magnet_radius_m + 1e-5

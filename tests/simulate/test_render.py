@@ -53,7 +53,7 @@ def _scaled(cam: Camera, f: float) -> Camera:
 
 
 def _arc(kappa: float, length: float, n: int = 401, plane_angle: float = 0.3):
-    """Planar constant-curvature centreline from the origin along +x, bending in a tilted plane."""
+    """Planar constant-curvature centerline from the origin along +x, bending in a tilted plane."""
     s = np.linspace(0.0, length, n)
     x = np.sin(kappa * s) / kappa
     d = (1 - np.cos(kappa * s)) / kappa
@@ -110,7 +110,7 @@ def test_ray_cylinder_test_matches_dense_sampling():
 
 
 def _helix_curve(n=301):
-    """A non-planar centreline of length 50 mm (a helix about +x, pitch 60 mm)."""
+    """A non-planar centerline of length 50 mm (a helix about +x, pitch 60 mm)."""
     s = np.linspace(0, 0.05, n)
     R, c = 0.008, 0.06 / (2 * np.pi)
     k = 1 / np.hypot(R, c)

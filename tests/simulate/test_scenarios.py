@@ -145,7 +145,7 @@ def test_simulate_writes_a_readable_recording(tmp_path):
         assert fr.status == "ok" and fr.truth is not None
         np.testing.assert_allclose(fr.field_world_T, truth["field_commanded"][i])
         np.testing.assert_allclose(fr.truth.tip_world, fr.truth.centerline_world[-1])
-        # the stored masks are the silhouettes of the stored truth centreline
+        # the stored masks are the silhouettes of the stored truth centerline
         masks = renderer.masks(
             fr.truth.centerline_world, s_m=truth["s_m"], tangents_world=truth["tangents"][i]
         )

@@ -1,0 +1,542 @@
+"""Centerline refinement from the silhouettes: the body's axis triangulated from its outlines.
+
+The carved cloud places the body only to its voxels (0.5 mm for a 2 mm body), and its slices
+alias: the link fit's centerline wanders by 0.1-0.3 mm with a slowly varying pattern that no
+smoothing removes, which is what limits the curvature of protocols A1-A3 (``cathtrack validate
+vision``). The silhouettes are seven times finer (a pixel is ~0.07 mm at 300 mm with f ~ 4266
+px) and the cameras are calibrated, so this module measures the axis in them, as
+:mod:`pipeline.tip` does for the magnet:
+
+* Under a pinhole camera the outline of a thin tube is a band about the image of its axis: the
+  midpoint of the band's two edges, taken across the band, is the image of the axis to second
+  order in r / depth (~1/300 here, so ~3 um). The midline needs neither the radius nor the
+  obliquity of the tube, which the band's width depends on.
+* The band's edges are the masks' "crack" points (:func:`pipeline.tip._cracks`): midpoints
+  between adjacent pixels on either side of the boundary, unbiased on average. Each is given to
+  the nearest centerline sample's image and measured across the image tangent there; a sample's
+  midline offset (px) is the mean of its two sides, kept only where both sides have points and
+  the band is as wide as the tube's image (a crossing or a touching branch widens it).
+* One camera fixes a sample's axis point along one direction (its image normal, back-projected);
+  two calibrated cameras fix it up to the tangent, which is held. The corrections of all samples
+  are one weighted least-squares problem (Gauss-Newton on the projection, pixels as residuals)
+  with a small penalty on the corrections' second differences: it bridges samples one camera
+  sees end-on or not at all, and is too weak to bend a real shape (its scale is below a pixel
+  over 3 mm).
+
+Only the flexible body is refined (the magnet is wider and rigid: :mod:`pipeline.tip`); its
+distal end is joined to the magnet's proximal cap, tangentially, when that pose is known. The
+base (and the distal end of a catheter without a magnet) is moved along the body to its end
+face: the outline of a disc, a half-ellipse whose offset from the disc's centre is known.
+
+Measured: on exact renders the body comes within 3.5-8 um on average of the truth from starts
+wandering 0.2 mm (tests/test_centerline.py); in ``cathtrack validate vision`` the 60 deg arc's
+radius is within 0.07 % and the helix tip within 0.007 mm RMS.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numba import njit
+from scipy.linalg import solveh_banded
+from scipy.spatial import cKDTree
+
+from calibration import Camera
+from pipeline.tip import _cracks, _rim_world
+from pipeline.types import Catheter
+
+
+@dataclass(frozen=True)
+class CenterlineRefinement:
+    """The body's centerline fitted to the silhouettes.
+
+    ``centerline_world`` (K, 3) m, base first: the refined body followed by the magnet's axis
+    (unchanged, or from ``magnet`` when given). ``rms_px`` per camera: RMS of the used samples'
+    midline offsets after the fit; ``coverage`` per camera: fraction of body samples whose
+    midline that camera measured; ``edge_noise_px`` per camera: the outline points' scatter
+    about the band's edges (~0.25-0.3 px for a clean mask); ``shift_rms_m``: RMS move of the body samples.
+    """
+
+    centerline_world: np.ndarray
+    rms_px: Mapping[str, float] = field(default_factory=dict)
+    coverage: Mapping[str, float] = field(default_factory=dict)
+    edge_noise_px: Mapping[str, float] = field(default_factory=dict)
+    shift_rms_m: float = float("nan")
+    iterations: int = 0
+
+
+def _arc(C: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+
+
+def _resample(C: np.ndarray, step: float) -> np.ndarray:
+    s = _arc(C)
+    n = max(4, int(np.ceil(s[-1] / step)) + 1)
+    u = np.linspace(0.0, s[-1], n)
+    return np.column_stack([np.interp(u, s, C[:, a]) for a in range(3)])
+
+
+def _tangents(P: np.ndarray) -> np.ndarray:
+    T = np.gradient(P, axis=0)
+    return T / np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-300)
+
+
+def _outline(
+    cam: Camera,
+    mask: np.ndarray,
+    P: np.ndarray,
+    reach_px: float,
+    magnet_rim_world: np.ndarray | None = None,
+) -> np.ndarray:
+    """The mask's crack points (N, 2) px within ``reach_px`` of the samples' image box, less
+    those on or within 2 px of the magnet's image (``magnet_rim_world``: its cap rims,
+    pipeline/tip.py), whose outline is not the body's band. Taken once per refinement."""
+    uv = cam.project(P)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    H, W = mask.shape[:2]
+    if uv.shape[0] == 0:
+        return np.zeros((0, 2))
+    lo = np.floor(uv.min(axis=0) - reach_px).astype(int)
+    hi = np.ceil(uv.max(axis=0) + reach_px).astype(int)
+    cr = _cracks(
+        mask, max(int(lo[0]), 0), max(int(lo[1]), 0), min(int(hi[0]), W), min(int(hi[1]), H)
+    )
+    if magnet_rim_world is None or cr.shape[0] == 0:
+        return cr
+    rim = cam.project(magnet_rim_world)
+    if not np.all(np.isfinite(rim)):
+        return cr
+    hull = cv2.convexHull(rim.astype(np.float32)).reshape(-1, 2)
+    margin = 3
+    b0 = np.floor(hull.min(axis=0)).astype(int) - margin
+    b1 = np.ceil(hull.max(axis=0)).astype(int) + margin + 1
+    # the hull rasterised (1/16 px vertices) and grown by 2 px, looked up at the cracks
+    box = np.zeros((b1[1] - b0[1], b1[0] - b0[0]), dtype=np.uint8)
+    cv2.fillConvexPoly(box, np.round((hull - b0) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+    box = cv2.dilate(box, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    ij = np.floor(cr - b0).astype(int)
+    inside = (
+        (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < box.shape[1]) & (ij[:, 1] < box.shape[0])
+    )
+    on = np.zeros(cr.shape[0], dtype=bool)
+    on[inside] = box[ij[inside, 1], ij[inside, 0]] > 0
+    return cr[~on]
+
+
+def _midlines(
+    cam: Camera, cr: np.ndarray, shape, P: np.ndarray, T: np.ndarray, r: float, gate: float
+):
+    """Per sample: the image normal's back-projection a (N, 3) (px per m), the midline offset
+    d (N,) px and its weight w (N,) (0 where this camera does not measure the sample), from
+    the outline's crack points ``cr`` (N, 2) of an image of ``shape``."""
+    n_s = P.shape[0]
+    h_m = 1e-6
+    # one projection for the samples, their tangents and the Jacobian's differences
+    uv_all = cam.project(np.concatenate([P, P + h_m * T, *(P + e for e in h_m * np.eye(3))]))
+    uv, uv_t = uv_all[:n_s], uv_all[n_s : 2 * n_s]
+    # d pixel / d point (n, 2, 3), forward differences
+    Jp = (uv_all[2 * n_s :].reshape(3, n_s, 2) - uv).transpose(1, 2, 0) / h_m
+    a = np.zeros((n_s, 3))
+    d = np.zeros(n_s)
+    w = np.zeros(n_s)
+    ok = np.all(np.isfinite(uv), axis=1)
+    H, W = shape[:2]
+    z = cam.to_camera(P)[:, 2]
+    f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+    half_px = f * r / np.maximum(z, 1e-9)  # the tube's half-width in the image
+    tau = (uv_t - uv) / h_m  # px per m of arc
+    tau_len = np.linalg.norm(tau, axis=1)
+    # a tube seen within ~17 deg of end-on has no band to take a midline across
+    ok &= tau_len > 0.3 * f / np.maximum(z, 1e-9)
+    ok &= (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
+    if ok.sum() < 2 or cr.shape[0] == 0:
+        return a, d, w, float("nan")
+    tau = tau / np.maximum(tau_len[:, None], 1e-300)
+    nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
+    reach = float(half_px[ok].max()) + gate + 2.0
+    # the sample's slab across the band
+    spacing = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    slab = 0.75 * np.median(spacing[np.isfinite(spacing)]) if spacing.size else 1.0
+    cnt_p, cnt_m, sum_p, sum_m, sq_p, sq_m = _band_sums(
+        np.ascontiguousarray(cr, dtype=np.float64),
+        np.ascontiguousarray(np.where(ok[:, None], uv, 0.0)),
+        np.ascontiguousarray(tau),
+        half_px,
+        ok,
+        float(gate),
+        float(slab),
+        reach,
+    )
+    both = ok & (cnt_p >= 2) & (cnt_m >= 2)
+    mean_p = np.where(both, sum_p / np.maximum(cnt_p, 1), 0.0)
+    mean_m = np.where(both, sum_m / np.maximum(cnt_m, 1), 0.0)
+    width = mean_p - mean_m
+    # a crossing or touching branch widens the band: that sample is not a midline
+    both &= np.abs(width - 2 * half_px) <= np.maximum(2.0, 0.15 * 2 * half_px)
+    d[both] = 0.5 * (mean_p[both] + mean_m[both])
+    # the outline's scatter about each side's mean, pooled: ~0.25-0.3 px for crack points of a
+    # clean mask (each within half a pixel of the edge), more for a noisy segmentation
+    dev = (sq_p - cnt_p * mean_p**2) + (sq_m - cnt_m * mean_m**2)
+    dof = (cnt_p - 1) + (cnt_m - 1)
+    edge_px = float(np.sqrt(dev[both].sum() / dof[both].sum())) if both.any() else 0.3
+    # the midline's variance from the two sides' means
+    var = edge_px**2 / 4 * (1 / np.maximum(cnt_p, 1) + 1 / np.maximum(cnt_m, 1))
+    w[both] = 1.0 / (var[both] + 0.01)  # floor: ~0.1 px of model error per sample
+    # d(offset)/d(point): the image normal through the projection's Jacobian
+    a[both] = np.einsum("ni,nij->nj", nrm[both], Jp[both])
+    return a, d, w, edge_px
+
+
+def refine_centerline(
+    centerline_world: np.ndarray,
+    masks: Mapping[str, np.ndarray],
+    cameras: Mapping[str, Camera],
+    catheter: Catheter,
+    *,
+    magnet: tuple[np.ndarray, np.ndarray] | None = None,
+    step_m: float = 0.5e-3,
+    iterations: int = 3,
+    gate_px: tuple[float, ...] = (10.0, 4.0, 2.0),
+    smooth_length_m: float = 0.25e-3,
+    min_coverage: float = 0.5,
+    refine_ends: bool = True,
+    max_shift_m: float = 1e-3,
+    max_rms_px: float = 1.0,
+) -> CenterlineRefinement:
+    """Refine a fitted centerline (K, 3) world m, base first, against the silhouettes.
+
+    ``masks`` and ``cameras`` by camera name (the silhouettes the cloud was carved from);
+    ``magnet``: the magnet's fitted pose ``(tip_world, direction_world)`` (pipeline/tip.py), to
+    which the body's end is joined; without it the input's magnet part is kept.
+    ``step_m``: spacing of the refined samples. ``gate_px``: outline points farther than this
+    from the expected band edge are ignored, one value per iteration (the last repeats).
+    ``smooth_length_m``: the shape's second differences are weighed so that over this length
+    they cost as much as a sample's midlines (it bridges samples no camera measures, and a
+    circle's second differences are constant, so it does not bend a bend).
+    ``refine_ends``: move the base (and a magnet-less distal end) along the body to its end
+    face in the silhouettes, where the silhouette ends there (a body that continues into a
+    sheath keeps the start's). ``max_shift_m``, ``max_rms_px``: a refinement that moved the
+    body further than this (RMS) from its start, or whose midlines still misfit a camera by
+    more, is refused; both gates are for a clean mask's outline noise (0.3 px) and grow in
+    proportion to the noise measured in this frame (``edge_noise_px``).
+
+    Raises ``ValueError`` when fewer than two cameras measure at least ``min_coverage`` of
+    the body's samples, or a refinement is refused.
+    """
+    C = np.asarray(centerline_world, dtype=np.float64)
+    if C.ndim != 2 or C.shape[1] != 3 or C.shape[0] < 4 or not np.all(np.isfinite(C)):
+        raise ValueError(f"refine_centerline: need a finite (K >= 4, 3) centerline; got {C.shape}")
+    names = [n for n in cameras if n in masks]
+    if len(names) < 2:
+        raise ValueError(f"refine_centerline needs two cameras' silhouettes; got {list(masks)}")
+    s = _arc(C)
+    Lm = float(catheter.magnet_length_m)
+    s_body = s[-1] - Lm
+    if magnet is not None:
+        t_m, u_m = (np.asarray(v, dtype=np.float64) for v in magnet)
+        m_prox = t_m - Lm * u_m
+    body = C[s <= s_body + 1e-12]
+    if magnet is not None:
+        # the body ends where the start passes the magnet's proximal cap: a start whose length
+        # is off (a wavy carved centerline is too long) would otherwise end inside the magnet
+        body = C[: int(np.argmin(np.linalg.norm(C - m_prox, axis=1))) + 1]
+    if body.shape[0] < 4:
+        raise ValueError("refine_centerline: the body is shorter than 4 samples")
+    rim_world = None
+    if magnet is not None:
+        rim_world = _rim_world(t_m, u_m, float(catheter.magnet_radius_m), Lm)
+    P0 = _resample(body, step_m)
+    P = P0.copy()
+    # the outline once: its points within reach of the start (the body's half-width, the
+    # widest gate and ~0.5 mm of motion)
+    outline, shape = {}, {}
+    for name in names:
+        cam, mask = cameras[name], np.asarray(masks[name], bool)
+        f_px = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        z_min = float(np.min(cam.to_camera(P0)[:, 2]))
+        reach = f_px * (catheter.body_radius_m + 0.5e-3) / max(z_min, 1e-9) + max(gate_px)
+        outline[name] = _outline(cam, mask, P0, reach, rim_world)
+        shape[name] = mask.shape
+    n = P.shape[0]
+    r = float(catheter.body_radius_m)
+    # D2^T D2 of the second differences (n - 2, n), the same for each coordinate: written out
+    # (pentadiagonal) rather than as a product, as small BLAS calls cost more than they do
+    D2tD2 = np.zeros((n, n))
+    for k, c in enumerate((1.0, -2.0, 1.0)):
+        for m, e in enumerate((1.0, -2.0, 1.0)):
+            i = np.arange(n - 2)
+            np.add.at(D2tD2, (i + k, i + m), c * e)
+    stats: dict[str, tuple[float, float, float]] = {}
+    it = 0
+    ends = [(0, 1.0)] + ([(n - 1, -1.0)] if Lm <= 0 else [])
+    for it in range(1, iterations + 1):
+        gate = gate_px[min(it - 1, len(gate_px) - 1)]
+        if refine_ends and it > 1:
+            # the free ends along the body, to their end faces' outline: the base, and the
+            # distal end of a catheter without a magnet (a magnet's end is the magnet's); the
+            # solve that follows places them across the body from their neighbours
+            moved_any = False
+            for k, sgn in ends:
+                moved = _end_moved(cameras, outline, P, k, sgn, r, step_m)
+                if moved is not None:
+                    P[k], moved_any = moved, True
+            if moved_any:  # even spacing again, or the smoothing would pull the ends back
+                s_p = _arc(P)
+                u = np.linspace(0.0, s_p[-1], n)
+                P = np.column_stack([np.interp(u, s_p, P[:, a]) for a in range(3)])
+        T = _tangents(P)
+        # normal equations of the 3n corrections, assembled as (n, 3, 3) blocks plus the band
+        A = np.zeros((n, 3, 3))
+        b = np.zeros((n, 3))
+        cover = {}
+        for name in names:
+            a, d, w, edge_px = _midlines(cameras[name], outline[name], shape[name], P, T, r, gate)
+            A += (w[:, None, None] * a[:, :, None]) * a[:, None, :]
+            b += (w * d)[:, None] * a  # the axis' image is d px along the normal: a . dx = d
+            used = w > 0
+            cover[name] = float(used.mean())
+            stats[name] = (
+                float(np.sqrt(np.mean(d[used] ** 2))) if used.any() else float("nan"),
+                cover[name],
+                edge_px,
+            )
+        if sum(c >= min_coverage for c in cover.values()) < 2:
+            raise ValueError(
+                "refine_centerline: the silhouettes show too little of the body "
+                + ", ".join(f"{k} {100 * v:.0f}%" for k, v in cover.items())
+                + f" (need {100 * min_coverage:.0f}% in two cameras)"
+            )
+        ev = np.linalg.eigvalsh(A)  # (n, 3)
+        wt = float(np.median(ev[ev[:, -1] > 0, -1])) if np.any(ev[:, -1] > 0) else 1.0
+        # hold the tangential component (the band does not observe it), weakly: the ends'
+        # constraints may stretch the body
+        A += 1e-3 * wt * T[:, :, None] * T[:, None, :]
+        # the base stays where it is along the body (the start's, or its end face's; across
+        # the body it follows its neighbours); the direction is a 3 mm chord, as a wandering
+        # start's local tangent would pin a lateral error in place
+        t0 = P[min(n - 1, round(3e-3 / step_m))] - P[0]
+        t0 /= np.linalg.norm(t0)
+        A[0] += 1e2 * wt * np.outer(t0, t0)
+        if magnet is not None:  # the body ends at the magnet's proximal cap centre
+            A[-1] += 1e2 * wt * np.eye(3)
+            b[-1] += 1e2 * wt * (m_prox - P[-1])
+        lam = wt * (smooth_length_m / step_m) ** 4
+        M = np.zeros((3 * n, 3 * n))
+        blk = 3 * np.arange(n)[:, None, None] + np.arange(3)
+        M[blk, blk.transpose(0, 2, 1)] = A
+        if magnet is not None:
+            # ... along the magnet's axis (the magnet is bonded to the body: the tangent is
+            # continuous): (I - u u^T)(P[-1] - P[-2]) = 0, a penalty on the last difference
+            Q = 1e2 * wt * (np.eye(3) - np.outer(u_m, u_m))
+            e = P[-1] - P[-2]
+            i1, i2 = slice(3 * n - 3, 3 * n), slice(3 * n - 6, 3 * n - 3)
+            M[i1, i1] += Q
+            M[i2, i2] += Q
+            M[i1, i2] -= Q
+            M[i2, i1] -= Q
+            b[-1] -= Q @ e
+            b[-2] += Q @ e
+        S = lam * D2tD2
+        for c in range(3):
+            M[c::3, c::3] += S
+        M[np.diag_indices(3 * n)] += 1e-9 * wt
+        # the penalty is on the shape's second differences (not the corrections'): a circle's
+        # are constant, so its fourth differences, which the penalty's gradient is, vanish and a
+        # constant-curvature stretch is not biased; where no camera measures, the body is
+        # continued as the cubic that joins its measured neighbours
+        dd = P[:-2] - 2.0 * P[1:-1] + P[2:]  # D2 P
+        g = np.zeros_like(P)  # D2^T (D2 P)
+        g[:-2] += dd
+        g[1:-1] -= 2.0 * dd
+        g[2:] += dd
+        b -= lam * g
+        dx = _solve_banded_sym(M, b.reshape(-1), bandwidth=8).reshape(n, 3)
+        P = P + dx
+        if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6 and not refine_ends:
+            break
+    # the body's end joins the magnet's proximal cap (its pose from the silhouettes) or the
+    # input's magnet part
+    if magnet is not None:
+        tail = m_prox + np.outer(np.linspace(0.0, Lm, max(2, int(np.ceil(Lm / step_m)) + 1)), u_m)
+    else:
+        tail = C[s > s_body + 1e-12]
+    out = np.vstack([P, tail])
+    shift = float(np.sqrt(np.mean(_distance_to_polyline(P, P0) ** 2)))
+    # the gates follow the outline's noise in this frame: a clean mask's crack points scatter
+    # ~0.25-0.3 px about the band's edges (_CLEAN_EDGE_NOISE_PX), a noisy segmentation's more,
+    # and its midlines and its start (the carved cloud) wander in proportion
+    scale = {
+        k: max(1.0, v[2] / _CLEAN_EDGE_NOISE_PX) if np.isfinite(v[2]) else 1.0
+        for k, v in stats.items()
+    }
+    shift_gate = max_shift_m * max(scale.values())
+    worst = max(
+        stats,
+        key=lambda k: stats[k][0] / (max_rms_px * scale[k]) if np.isfinite(stats[k][0]) else -1.0,
+    )
+    # a start within the carved cloud's ~0.3 mm moves by that much; a body that went further,
+    # or whose midlines still misfit by a pixel, followed some other outline
+    if shift > shift_gate:
+        raise ValueError(
+            f"refine_centerline: the body moved {1e3 * shift:.2f} mm RMS from its start "
+            f"(> {1e3 * shift_gate:.2g} mm): the silhouettes' band is not the fitted body's"
+        )
+    gate = max_rms_px * scale[worst]
+    if stats[worst][0] > gate:
+        raise ValueError(
+            f"refine_centerline: camera {worst!r}: the midlines misfit by "
+            f"{stats[worst][0]:.2f} px RMS (> {gate:.2g} px at outline noise "
+            f"{stats[worst][2]:.2f} px)"
+        )
+    return CenterlineRefinement(
+        centerline_world=out,
+        rms_px={k: v[0] for k, v in stats.items()},
+        coverage={k: v[1] for k, v in stats.items()},
+        edge_noise_px={k: v[2] for k, v in stats.items()},
+        shift_rms_m=shift,
+        iterations=it,
+    )
+
+
+# the scatter of a clean mask's crack points about the band's edges (0.25-0.3 px measured):
+# the outline noise at which the gates are max_rms_px and max_shift_m
+_CLEAN_EDGE_NOISE_PX = 0.3
+
+
+def _distance_to_polyline(X: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Distance (m) of points X (N, 3) to the polyline C (M, 3)."""
+    a, ab = C[:-1], np.diff(C, axis=0)
+    w = X[:, None, :] - a[None]
+    t = np.clip(
+        np.einsum("nmk,mk->nm", w, ab) / np.maximum(np.einsum("mk,mk->m", ab, ab), 1e-300), 0, 1
+    )
+    d = w - t[:, :, None] * ab[None]
+    return np.sqrt(np.min(np.einsum("nmk,nmk->nm", d, d), axis=1))
+
+
+def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:
+    """The body's end sample ``k`` (``sgn`` +1 at the base, -1 at the distal end) moved along
+    the body to its end face's outline in the cameras (None where no camera shows an end
+    face, e.g. a body that continues into a sheath).
+
+    The end face is a disc of the body's radius; its image is an ellipse of semi-axes w (the
+    band's half-width) across and b = w |t . ray| along the image tangent, and only its outer
+    half is outline. The crack points within 0.6 w of the axis lie on that half-ellipse at
+    0.8 b to b beyond the disc's centre (0.93 b on average), which is subtracted.
+    """
+    m = min(P.shape[0] - 1, max(1, round(2e-3 / step_m)))
+    inward = (P[m] - P[0]) if sgn > 0 else (P[-1 - m] - P[-1])
+    inward = inward / np.linalg.norm(inward)
+    est, wts = [], []
+    for name, cr in outline.items():
+        cam = cameras[name]
+        if cr.shape[0] == 0:
+            continue
+        h = 1e-6
+        uv = cam.project(np.stack([P[k], P[k] - h * inward]))
+        if not np.all(np.isfinite(uv)):
+            continue
+        out_px = (uv[1] - uv[0]) / h  # px per m outward along the body
+        rate = float(np.linalg.norm(out_px))
+        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        z = float(cam.to_camera(P[k][None])[0, 2])
+        w = f * r / z
+        if rate < 0.3 * f / z:  # seen nearly end-on: no end face to measure along the body
+            continue
+        tau = out_px / rate
+        rel = cr - uv[0]
+        along = rel @ tau  # px, outward
+        across = rel @ np.array([-tau[1], tau[0]])
+        # the end face's outline: near the axis, within ~1.5 mm of the start's end
+        sel = (np.abs(across) < 0.6 * w) & (np.abs(along) < 1.5e-3 * rate + w)
+        if sel.sum() < 3:
+            continue
+        ray = P[k] - cam.center_world
+        ray /= np.linalg.norm(ray)
+        b = w * abs(float(inward @ ray))
+        est.append((float(np.mean(along[sel])) - 0.93 * b) / rate)
+        wts.append(rate * sel.sum() ** 0.5)
+    if not est:
+        return None
+    # positive: the end lies beyond the sample, outward (against ``inward``)
+    return P[k] - float(np.average(est, weights=wts)) * inward
+
+
+def _solve_banded_sym(M: np.ndarray, b: np.ndarray, bandwidth: int) -> np.ndarray:
+    """Solve M x = b for a symmetric positive-definite M whose entries vanish beyond
+    ``bandwidth`` off the diagonal (scipy's banded Cholesky, upper form)."""
+    N = M.shape[0]
+    ab = np.zeros((bandwidth + 1, N))
+    for k in range(bandwidth + 1):
+        ab[bandwidth - k, k:] = np.diagonal(M, k)
+    return solveh_banded(ab, b)
+
+
+def _band_sums_numpy(cr, uv, tau, half_px, ok, gate, slab, reach):
+    """Reference of :func:`_band_sums` (cKDTree and NumPy), kept for the tests."""
+    n_s = uv.shape[0]
+    nrm = np.column_stack([-tau[:, 1], tau[:, 0]])
+    idx_ok = np.flatnonzero(ok)
+    dist, j = cKDTree(uv[idx_ok]).query(cr, distance_upper_bound=reach)
+    sel = np.isfinite(dist)
+    cr, j = cr[sel], idx_ok[j[sel]]
+    rel = cr - uv[j]
+    along = np.einsum("ij,ij->i", rel, tau[j])
+    off = np.einsum("ij,ij->i", rel, nrm[j])
+    keep = (np.abs(along) <= slab) & (np.abs(np.abs(off) - half_px[j]) <= gate) & (j != 0)
+    j, off = j[keep], off[keep]
+    plus = off > 0
+    return (
+        np.bincount(j[plus], minlength=n_s),
+        np.bincount(j[~plus], minlength=n_s),
+        np.bincount(j[plus], weights=off[plus], minlength=n_s),
+        np.bincount(j[~plus], weights=off[~plus], minlength=n_s),
+        np.bincount(j[plus], weights=off[plus] ** 2, minlength=n_s),
+        np.bincount(j[~plus], weights=off[~plus] ** 2, minlength=n_s),
+    )
+
+
+@njit(cache=True)
+def _band_sums(cr, uv, tau, half_px, ok, gate, slab, reach):
+    """Per sample: counts, sums and sums of squares of the signed offsets (px) of the crack
+    points on either side of its band. A crack point belongs to its nearest sample (among ``ok``, within
+    ``reach`` px), is measured across that sample's image tangent ``tau`` (unit), and is kept
+    within ``slab`` px along it and ``gate`` px of the expected edge (``half_px``). The base
+    sample (0) takes none: its slab reaches past the body's end face."""
+    n_s = uv.shape[0]
+    cnt_p = np.zeros(n_s, np.int64)
+    cnt_m = np.zeros(n_s, np.int64)
+    sum_p = np.zeros(n_s)
+    sum_m = np.zeros(n_s)
+    sq_p = np.zeros(n_s)
+    sq_m = np.zeros(n_s)
+    r2 = reach * reach
+    for k in range(cr.shape[0]):
+        x, y = cr[k, 0], cr[k, 1]
+        best, jb = r2, -1
+        for j in range(n_s):
+            if not ok[j]:
+                continue
+            dx, dy = x - uv[j, 0], y - uv[j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, jb = d2, j
+        if jb <= 0:  # none within reach, or the base
+            continue
+        dx, dy = x - uv[jb, 0], y - uv[jb, 1]
+        along = dx * tau[jb, 0] + dy * tau[jb, 1]
+        off = -dx * tau[jb, 1] + dy * tau[jb, 0]
+        if abs(along) > slab or abs(abs(off) - half_px[jb]) > gate:
+            continue
+        if off > 0:
+            cnt_p[jb] += 1
+            sum_p[jb] += off
+            sq_p[jb] += off * off
+        else:
+            cnt_m[jb] += 1
+            sum_m[jb] += off
+            sq_m[jb] += off * off
+    return cnt_p, cnt_m, sum_p, sum_m, sq_p, sq_m
