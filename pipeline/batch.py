@@ -63,6 +63,13 @@ class RecordingOutcome:
     dropped: int = 0
     errors: dict[str, dict[str, float]] = field(default_factory=dict)  # estimator -> stats (mm)
     timings_s: dict[str, float] = field(default_factory=dict)
+    # what the tasks open: the path, or a RecordingSource with its reader's options (MCAP
+    # files other tools wrote: image topics, rig)
+    source: object = field(default=None, repr=False, compare=False)
+
+    @property
+    def opens(self):
+        return self.recording if self.source is None else self.source
 
     @property
     def frames_per_s(self) -> float:
@@ -145,8 +152,9 @@ def _cached_chain(recording_path: str, config: Config):
 
 def vision_chunk(
     recording_path: str, indices: list[int], config: Config
-) -> tuple[list, float, float]:
-    """Task: the vision chain on the frames ``indices``; returns (outputs, seconds, start).
+) -> tuple[list, float, float, list[str]]:
+    """Task: the vision chain on the frames ``indices``; returns (outputs, seconds, start,
+    notes on how the background was learnt).
 
     The opened recording and its chain are kept across chunks. Frames whose images the run's
     MCAP shows (every ``[logging] image_every``-th) keep their images and masks in the output,
@@ -165,11 +173,13 @@ def vision_chunk(
             f"vision returned {len(out)} outputs for {len(indices)} frames "
             f"({indices[0]}..{indices[-1]})"
         )
-    return list(out), time.perf_counter() - t0, start
+    bg = chain.background
+    notes = [] if bg is None else [f"background of camera {c!r} learnt from the frames: {t}" for c, t in bg.notes.items()]  # fmt: skip
+    return list(out), time.perf_counter() - t0, start, notes
 
 
 def sequence_and_finish(
-    recording_path: str, run_dir: str, config: Config, *chunks: tuple[list, float, float]
+    recording_path: str, run_dir: str, config: Config, *chunks: tuple[list, float, float, list[str]]
 ) -> dict:
     """Task: the stateful stages in frame order, then the run folder; returns a report dict.
 
@@ -182,9 +192,11 @@ def sequence_and_finish(
     from pipeline.runfolder import finish_run
 
     _size_thread_pools()
-    vision = [v for outputs, _, _ in chunks for v in outputs]
-    vision_s = float(sum(s for _, s, _ in chunks))
-    first_start = min(start for _, _, start in chunks)
+    vision = [v for outputs, *_ in chunks for v in outputs]
+    vision_s = float(sum(c[1] for c in chunks))
+    first_start = min(c[2] for c in chunks)
+    # how the workers' learnt backgrounds were repaired (the same for every chunk)
+    bg_notes = list(dict.fromkeys(n for c in chunks for n in c[3]))
     t0 = time.perf_counter()
     Path(run_dir).mkdir(parents=True, exist_ok=True)
     # The logger's context closes the MCAP on errors and on SIGINT/SIGTERM (pipeline/logger).
@@ -193,6 +205,9 @@ def sequence_and_finish(
         first_t_ns = min((int(v.t_ns) for v in vision), default=0)
         log_run_start(logger, rec, config, recording_path, first_t_ns)
         seq = estimate_sequence(rec, vision, config, logger=logger)
+        seq.notes[:0] = bg_notes
+        for message in bg_notes:
+            logger.log(first_t_ns, "warning", message)
         t1 = time.perf_counter()
         for v, r in zip(vision, seq.results, strict=True):
             log_preview(logger, v)
@@ -385,23 +400,24 @@ def run_batch(
     config = config or Config()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [str(Path(r)) for r in recordings]
+    sources = list(recordings)
+    paths = [str(Path(r)) for r in sources]
     if not paths:
         raise ValueError("no recordings given")
     outcomes = [
-        RecordingOutcome(recording=p, name=n, run_dir=str(out_dir / n))
-        for p, n in zip(paths, _run_names(paths), strict=True)
+        RecordingOutcome(recording=p, name=n, run_dir=str(out_dir / n), source=src)
+        for p, n, src in zip(paths, _run_names(paths), sources, strict=True)
     ]
 
     # What needs running: open each recording here (cheap: metadata and frame count only).
     todo: list[tuple[RecordingOutcome, int]] = []
     for o in outcomes:
         try:
-            n = len(open_recording(o.recording))
+            n = len(open_recording(o.opens))
             if n == 0:
                 raise ValueError(f"{o.recording}: the recording has no frames")
             o.frames = n
-            if run_is_complete(o.run_dir, o.recording, config):
+            if run_is_complete(o.run_dir, o.opens, config):
                 o.status, o.reason = STATUS_SKIPPED, "complete: same input and config"
                 _outcome_from_run_dir(o)
             else:
@@ -435,7 +451,7 @@ def run_batch(
             for idx in _chunks(n, chunk):
                 f = client.submit(
                     vision_chunk,
-                    o.recording,
+                    o.opens,
                     idx,
                     config,
                     pure=False,
@@ -446,7 +462,7 @@ def run_batch(
                 vision.append(f)
             fin = client.submit(
                 sequence_and_finish,
-                o.recording,
+                o.opens,
                 o.run_dir,
                 config,
                 *vision,

@@ -54,9 +54,21 @@ def run_recording(
         frames = _progress(rec, progress, "vision", _prefetched(rec))
         vision = [chain.process(frame, logger) for frame in frames]
         seq = estimate_sequence(rec, vision, config, logger=logger)
+        seq.notes[:0] = background_notes(rec, chain, logger)
         for v, r in zip(vision, seq.results, strict=True):
             log_estimates(logger, v, r)
         return finish_run(rec, recording_path, out, config, vision, seq)
+
+
+def background_notes(rec, chain: VisionChain, logger: Logger) -> list[str]:
+    """How a learnt background was made and repaired, per camera: never silent (console,
+    the MCAP's /log, summary.json's notes)."""
+    notes = [] if chain.background is None else list(chain.background.notes.items())
+    out = [f"background of camera {cam!r} learnt from the frames: {text}" for cam, text in notes]
+    for message in out:
+        _log.warning("%s: %s", rec.name, message)
+        logger.log(_first_t_ns(rec), "warning", message)
+    return out
 
 
 def open_run_recording(recording_path):

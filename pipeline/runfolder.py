@@ -117,8 +117,10 @@ def results_csv(results: Iterable[FrameResult], estimators: Sequence[str]) -> st
 
 
 def estimator_names(results: Sequence[FrameResult]) -> list[str]:
-    """Estimators in order of first appearance: the column order of results.csv."""
-    names: list[str] = []
+    """Estimators in order of first appearance: the column order of results.csv. ``vision``
+    always comes first, so that a run whose every frame was dropped still lists each frame
+    with its reason."""
+    names: list[str] = ["vision"] if results else []
     for r in results:
         for k in r.tips_world:
             if k not in names:

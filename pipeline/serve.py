@@ -326,14 +326,20 @@ def serve(
     For a recording, ``inputs_only`` streams its images, field and truth without running the
     pipeline; ``out`` also writes what was streamed to ``out/run.mcap``.
     """
-    source = Path(source)
-    if not source.exists():
-        raise FileNotFoundError(f"nothing to serve: {source} does not exist")
-    if loop < 1:
-        raise ValueError(f"loop must be >= 1, got {loop}")
+    from pipeline.recording import RecordingSource
     from pipeline.recording.mcap_input import _can_open as is_mcap_recording
 
-    if source.suffix.lower() == ".mcap" and not is_mcap_recording(source):
+    # a RecordingSource (an MCAP another tool wrote, with its image topics and rig) is served
+    # as the recording it is; a path may also be a run's MCAP
+    if not isinstance(source, RecordingSource):
+        source = Path(source)
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"nothing to serve: {path} does not exist")
+    if loop < 1:
+        raise ValueError(f"loop must be >= 1, got {loop}")
+    is_source = isinstance(source, RecordingSource)
+    if not is_source and path.suffix.lower() == ".mcap" and not is_mcap_recording(path):
         streamer = McapStreamer(source, host=host, port=port, speed=speed)
         echo(
             f"serving {source} on {streamer.url} (open it in Foxglove: Open connection -> Foxglove WebSocket)"

@@ -29,7 +29,7 @@ from pipeline.fitting import fit_links, linkfit_from_centerline, linkfit_from_jo
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.quality import Assessment, assess
-from pipeline.segmentation import BackgroundModel, segment
+from pipeline.segmentation import BackgroundModel, segment, tube_prior
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
 
@@ -104,6 +104,11 @@ class VisionChain:
     ) -> VisionChain:
         """A chain for a rig and catheter; ``background`` is required to segment images."""
         names = list(cameras) if cameras is not None else list(getattr(rig, "cameras", {}) or [])
+        if background is not None and rig is not None and not background.priors:
+            # the tube's image width and base in each view, which segmentation uses to keep
+            # the catheter (a model learnt from a recording carries them already)
+            priors = tube_prior(rig, catheter, T_world_base)
+            background = BackgroundModel(background.backgrounds, background.notes, priors)
         return cls(config, rig, names, catheter, np.asarray(T_world_base, float), background)
 
     @classmethod

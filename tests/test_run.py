@@ -254,3 +254,24 @@ def test_the_chain_sits_on_the_silhouette_refined_centerline(recording):
     )
     assert e_ref.mean() < 0.03e-3
     assert e_ref.mean() < e_carved.mean() / 3
+
+
+def test_a_learnt_background_is_never_used_silently(tmp_path):
+    """Without background images the run learns one from the frames (the catheter's base
+    never moves: it is repaired); what was learnt and repaired is in summary.json's notes,
+    and the vision tips stay within 0.05 mm of the truth."""
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "recordings" / "sample"
+    rec = tmp_path / "nobg"
+    shutil.copytree(sample, rec)
+    for p in (rec / "images").glob("background_*.png"):
+        p.unlink()
+    cfg = Config.load(sample / "demo.toml")
+    cfg.logging.mcap = False
+    cfg.report = False
+    summary = run_recording(rec, tmp_path / "run", cfg, progress=False)
+    notes = [n for n in summary["notes"] if n.startswith("background of camera")]
+    assert {n.split("'")[1] for n in notes} == {"top", "side"}, summary["notes"]
+    assert summary["processed"] == summary["frames"]
+    assert summary["tip_error"]["vision"]["max_mm"] < 0.05

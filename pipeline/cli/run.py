@@ -281,7 +281,9 @@ def batch_cmd(
         None, "--workers", min=1, help="embedded LocalCluster workers (default: one per core)"
     ),
     chunk: int = typer.Option(16, "--chunk", min=1, help="frames per vision task"),
-    config: Path | None = typer.Option(None, "--config", help="config TOML (default: built-in)"),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="config TOML (default: built-in)"
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     image_topic: list[str] = _IMAGE_TOPIC_OPT,
     field_topic: str | None = _FIELD_TOPIC_OPT,

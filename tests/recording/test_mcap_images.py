@@ -415,3 +415,39 @@ def test_cli_runs_a_foreign_mcap(simulated, tmp_path):
     assert res.exit_code == 2 and "takes no option" in res.stderr
     res = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "r4"), "--rig", "x.yaml"])
     assert res.exit_code == 2 and "need --image-topic" in res.stderr
+
+
+def test_batch_runs_a_foreign_mcap_with_its_reader_options(simulated, tmp_path):
+    """`cathtrack batch` hands the image topics, rig and catheter to its Dask tasks (a real
+    local cluster), and tracks the same vision tips as `cathtrack run`."""
+    import csv
+
+    png = open_recording(simulated[0])
+    path = tmp_path / "lab.mcap"
+    _foxglove_mcap(png, path)
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(CONFIG_TOML)
+    opts = _options_args(tmp_path, png)
+    res = CliRunner().invoke(app, ["run", str(path), "-c", str(cfg), "-q", "--out", str(tmp_path / "r"), *opts])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(
+        app,
+        [
+            "batch",
+            str(path),
+            "--config",
+            str(cfg),
+            "--out",
+            str(tmp_path / "b"),
+            "--workers",
+            "1",
+            *opts,
+        ],
+    )
+    assert res.exit_code == 0, (res.output, res.stderr)
+
+    def vision(run):
+        with open(run / "results.csv") as f:
+            return [r["tip_x_m"] for r in csv.DictReader(f) if r["estimator"] == "vision"]
+
+    assert vision(tmp_path / "b" / "lab") == vision(tmp_path / "r") != []
