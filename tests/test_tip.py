@@ -289,24 +289,21 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
     ce = CalibrationError()
     ours, bound, to_bound, nees_values, triangulated = [], [], [], [], 0
     for seed in range(8):
-        bad = ce.perturb(rig, np.random.default_rng(seed))
+        bad = ce.perturb(rig, np.random.default_rng(seed))  # it carries the calibration's sigmas
         b = perfect_method_tips(rig, bad, pts[-1][None])[0]
-        res = refine_tip(fit, masks, bad.cameras, cat)
+        nosig = dict.fromkeys(("sigma_f_px", "sigma_c_px", "sigma_rot_rad", "sigma_t_m"))
+        bare = {n: dataclasses.replace(c, **nosig) for n, c in bad.cameras.items()}
+        res = refine_tip(fit, masks, bare, cat)
         assert set(res.disagreement_px) == {"top", "side"}
         triangulated += res.triangulated
         ours.append(np.linalg.norm(res.tip_world - pts[-1]))
         bound.append(np.linalg.norm(b - pts[-1]))
         to_bound.append(np.linalg.norm(res.tip_world - b))
-        cams = {
-            n: dataclasses.replace(
-                c,
-                sigma_f_px=ce.sigma_focal_rel * c.K[0, 0],
-                sigma_c_px=ce.sigma_pp_px,
-                sigma_rot_rad=np.radians(ce.sigma_rot_deg),
-                sigma_t_m=ce.sigma_trans_m,
-            )
-            for n, c in bad.cameras.items()
-        }
+        cams = bad.cameras
+        for c in cams.values():
+            assert c.sigma_c_px == ce.sigma_pp_px and c.sigma_t_m == ce.sigma_trans_m
+            assert c.sigma_rot_rad == pytest.approx(np.radians(ce.sigma_rot_deg))
+            assert c.sigma_f_px == pytest.approx(ce.sigma_focal_rel * c.K[0, 0], rel=0.01)
         with_sigma = refine_tip(fit, masks, cams, cat)
         np.testing.assert_allclose(with_sigma.tip_world, res.tip_world, atol=1e-12)
         # without the sigmas only the misfit the error leaves in the outlines counts
