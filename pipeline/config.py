@@ -415,6 +415,12 @@ class QualityConfig(_Section):
     degraded_inflation: float = Field(
         3.0, ge=1, description="a degraded frame's vision noise is inflated by this factor"
     )
+    min_cnr: float = Field(
+        5.0,
+        ge=0,
+        description="a silhouette's contrast-to-noise ratio below this degrades the frame "
+        "(the outline found is biased inward at low contrast)",
+    )
 
 
 class TrackingConfig(_Section):

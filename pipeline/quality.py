@@ -56,11 +56,17 @@ def assess(
     masks: Mapping[str, np.ndarray] | None = None,
     cameras: Mapping | None = None,
     refinement_reasons: Sequence[str] = (),
+    image_quality: Mapping[str, float] | None = None,
 ) -> Assessment:
     """The quality of one frame's final fit (see the module docstring).
 
     ``masks`` and ``cameras`` (by camera name) enable the re-projection checks; without them
     (recordings that deliver clouds) only the length and the base are checked.
+    ``image_quality``: the segmentation's figures (``Silhouettes.quality``); a camera whose
+    silhouette's contrast-to-noise ratio ``{cam}_cnr`` is below ``config.min_cnr`` degrades
+    the frame: at low contrast the outline found lies inside the true one (a translucent
+    tube's contrast fades toward its rim), so the refined tip is biased by more than its
+    noise says (validate imaging, low-contrast: 0.7-1 mm short at CNR 2.8).
     """
     suspect: list[str] = []
     degraded: list[str] = list(refinement_reasons)
@@ -91,6 +97,11 @@ def assess(
             )
         if np.linalg.norm(offset) > config.base_tol_m:
             suspect.append(f"fitted base {np.linalg.norm(offset) * 1e3:.2f} mm from the known base")
+    for name in masks or {}:
+        cnr = (image_quality or {}).get(f"{name}_cnr", float("nan"))
+        if np.isfinite(cnr) and cnr < config.min_cnr:
+            metrics[f"{name}_cnr"] = float(cnr)
+            degraded.append(f"{name}: contrast-to-noise {cnr:.1f}, the outline is biased")
     if masks and cameras:
         for name, mask in masks.items():
             on, unexplained = reprojection(C, catheter, cameras[name], mask, config.margin_px)

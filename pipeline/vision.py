@@ -178,6 +178,7 @@ class VisionChain:
             masks=None if sil is None else sil.masks,
             cameras=None if self.rig is None else self.rig.cameras,
             refinement_reasons=refinement_reasons,
+            image_quality=None if sil is None else sil.quality,
         )
 
     def with_tip(self, fit: LinkFit, tip_world: np.ndarray) -> LinkFit:

@@ -119,3 +119,18 @@ def test_reprojection_of_a_shape_outside_the_image_is_off_the_mask(scene):
         np.asarray(C) + np.array([1.0, 0, 0]), rec.catheter, rec.rig.cameras[cam], masks[cam], 3.0
     )
     assert on == 0.0
+
+
+def test_a_low_contrast_silhouette_degrades_the_frame(scene):
+    """At CNR ~3 the outline found lies inside the true one (validate imaging: the tip 0.7-1 mm
+    short with a refinement that looks fine): the frame says so. At 9 DN noise (CNR ~12) it
+    does not."""
+    rec, C, masks = scene
+    low = {f"{c}_cnr": 2.8 for c in masks}
+    a = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig(),
+               masks=masks, cameras=rec.rig.cameras, image_quality=low)  # fmt: skip
+    assert a.quality == "degraded" and "contrast-to-noise 2.8" in a.reason
+    fine = {f"{c}_cnr": 12.0 for c in masks}
+    b = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig(),
+               masks=masks, cameras=rec.rig.cameras, image_quality=fine)  # fmt: skip
+    assert b.quality == "ok"
