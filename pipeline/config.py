@@ -143,7 +143,10 @@ class SegmentationConfig(_Section):
     )
     max_components: int = Field(4, ge=1, description="at most this many components per camera")
     fill_holes_px: int = Field(
-        3000, ge=0, description="fill holes up to this area (specular highlights)"
+        6000,
+        ge=0,
+        description="fill holes up to this area (specular highlights: the magnet's, seen "
+        "along its axis, reaches ~3600 px at BigMag's scale; a curled body's loop is larger)",
     )
     roi_margin_px: int = Field(
         8, ge=0, description="full resolution runs only in the foreground box plus this margin"
