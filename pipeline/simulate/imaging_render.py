@@ -39,6 +39,7 @@ from pipeline.simulate.scenarios import (
     _plain,
     check_in_view,
     planar_shape_world,
+    set_scene_truth,
 )
 from pipeline.types import Catheter
 
@@ -532,17 +533,7 @@ def write_imaging_recording(
                 scene.centerline_world[i, -1],
                 scene.field_acting_world_T[i],
             )
-        writer.set_truth_extra(
-            s_m=scene.s_m,
-            tangents=scene.tangents_world,
-            field_commanded=scene.field_cmd_world_T,
-            body_radius_m=np.float64(scene.catheter.body_radius_m),
-            magnet_radius_m=np.float64(scene.catheter.magnet_radius_m),
-            magnet_length_m=np.float64(scene.catheter.magnet_length_m),
-            mask_max_segment_m=np.float64(r.config.max_segment_m),
-            visible_fraction=visible,
-            **scene.truth_extra,
-        )
+        set_scene_truth(writer, scene, r.config.max_segment_m, visible_fraction=visible)
         (writer.tmp / "truth").mkdir(exist_ok=True)
         r.rig.save(writer.tmp / "truth" / "rig_true.yaml")
         path = writer.close()

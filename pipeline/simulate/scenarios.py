@@ -589,6 +589,22 @@ class SimulationReport:
         )
 
 
+def set_scene_truth(writer, scene, max_segment_m: float, **more) -> None:
+    """truth.npz's arrays besides the per-frame truth: the scene's arc lengths, tangents,
+    commanded field, the catheter's radii and the masks' segment length (and ``more``)."""
+    writer.set_truth_extra(
+        s_m=scene.s_m,
+        tangents=scene.tangents_world,
+        field_commanded=scene.field_cmd_world_T,
+        body_radius_m=np.float64(scene.catheter.body_radius_m),
+        magnet_radius_m=np.float64(scene.catheter.magnet_radius_m),
+        magnet_length_m=np.float64(scene.catheter.magnet_length_m),
+        mask_max_segment_m=np.float64(max_segment_m),
+        **more,
+        **scene.truth_extra,
+    )
+
+
 def simulate(
     name: str,
     out,
@@ -706,16 +722,7 @@ def simulate(
             ) as pool:
                 it = pool.map(_render_task, tasks, chunksize=2)
                 store(_progress(it, progress, f"{name}: render", len(tasks)))
-        writer.set_truth_extra(
-            s_m=scene.s_m,
-            tangents=scene.tangents_world,
-            field_commanded=scene.field_cmd_world_T,
-            body_radius_m=np.float64(scene.catheter.body_radius_m),
-            magnet_radius_m=np.float64(scene.catheter.magnet_radius_m),
-            magnet_length_m=np.float64(scene.catheter.magnet_length_m),
-            mask_max_segment_m=np.float64(config.max_segment_m),
-            **scene.truth_extra,
-        )
+        set_scene_truth(writer, scene, config.max_segment_m)
         path = writer.close()
     except BaseException:
         writer.abort()
