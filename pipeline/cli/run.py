@@ -232,6 +232,11 @@ def _print_summary(summary: dict, out: Path) -> None:
     )
     for d in summary["dropped"][:5]:
         console.print(f"  dropped frame {d['frame']}: {d['reason']}")
+    q = summary.get("quality")
+    if q:
+        console.print(f"quality: {q['ok']} ok, {q['degraded']} degraded, {q['suspect']} suspect")
+        for f in q["flagged"][:5]:
+            console.print(f"  {f['quality']} frame {f['frame']}: {f['reason']}")
     if summary["tip_error"]:
         t = Table(title="tip error against truth (mm)")
         for col in ("estimator", "n", "mean", "std", "RMS", "max"):
