@@ -36,6 +36,7 @@ bench: $(STAMP)
 validate: $(STAMP)
 	$(BIN)/cathtrack validate vision --out runs/validate_vision
 	$(BIN)/cathtrack validate prbm --out runs/validate_prbm
+	$(BIN)/cathtrack validate imaging --out runs/validate_imaging
 
 system-deps:
 	@missing=""; for p in $(DEBIAN_LIBS); do \
