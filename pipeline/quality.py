@@ -141,19 +141,31 @@ def reprojection(
     inside = ok & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
     on = np.zeros(len(uv), bool)
     on[inside] = mask[iv[inside], iu[inside]]
-    # the tube's widest image radius (the magnet's, at the nearest sample)
+    # the body and the magnet drawn each with its own image radius (at its nearest sample):
+    # one radius for all would let the magnet's width explain a shadow beside the body
     z = camera.to_camera(C)[:, 2]
     f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
-    radius_m = max(catheter.body_radius_m, catheter.magnet_radius_m)
-    r_px = float(f * radius_m / max(float(np.min(z[z > 0])), 1e-9)) if np.any(z > 0) else 0.0
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    on_magnet = s >= s[-1] - catheter.magnet_length_m
+    parts = []
+    for sel, radius_m in ((~on_magnet, catheter.body_radius_m), (on_magnet, catheter.magnet_radius_m)):  # fmt: skip
+        sel = sel.copy()
+        if sel.any() and sel.sum() < len(sel):  # join the parts: each includes the joint
+            k = int(np.flatnonzero(on_magnet)[0])
+            sel[max(k - 1, 0) : k + 1] = True
+        zs = z[sel & (z > 0)]
+        if zs.size:
+            parts.append((sel & ok, float(f * radius_m / max(float(zs.min()), 1e-9))))
     # the mask's bounding box (OpenCV scans the 8-bit view without a copy)
     bx, by, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
     if bw == 0 or bh == 0:
         return float(on.mean()) if on.size else 0.0, 1.0
     x0, x1, y0, y1 = bx, bx + bw, by, by + bh
     tube = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    pts = uv[ok] - np.array([x0, y0])
-    if len(pts) >= 2:
+    for sel, r_px in parts:
+        pts = uv[sel] - np.array([x0, y0])
+        if len(pts) < 2:
+            continue
         thickness = max(1, int(np.ceil(2.0 * (r_px + margin_px))))
         # 4 fractional bits: the polyline is drawn at 1/16 px
         cv2.polylines(
