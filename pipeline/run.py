@@ -127,8 +127,9 @@ NO_FIELD_NOTE = (
 
 def _model_input(v: VisionOutput) -> VisionOutput:
     """What the model-based estimators see of a frame: its field, made unknown (NaN) when the
-    field or the gradient force is not finite, so that they skip the frame (the PRBM coasts
-    from its last solution, the observers wait) while vision keeps it."""
+    field or the gradient force is not finite, so that they give no estimate there (their
+    warm starts and observer states carry over to the next frame with a field) while vision
+    keeps it."""
     F = v.gradient_force_world_N
     if np.all(np.isfinite(v.field_world_T)) and (F is None or np.all(np.isfinite(F))):
         return v
