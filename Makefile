@@ -8,7 +8,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.cathtrack-installed
 DEBIAN_LIBS := libusb-1.0-0 libgomp1 \
 	gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools libgirepository1.0-dev libcairo2-dev pkg-config
-BUILD_INPUTS := pyproject.toml CMakeLists.txt $(shell find cpp -name '*.cpp' -o -name '*.hpp' -o -name 'CMakeLists.txt' 2>/dev/null)
+# The editable install maps the package's module files when it is made: a module added,
+# moved or removed since needs a new install. MODULES lists them; it is rewritten (and so
+# triggers the install) only when the list changes.
+MODULES := $(VENV)/.cathtrack-modules
+$(shell mkdir -p $(VENV) && find pipeline calibration -name '*.py' -not -path '*/__pycache__/*' | sort > $(MODULES).new && (cmp -s $(MODULES).new $(MODULES) || mv $(MODULES).new $(MODULES)); rm -f $(MODULES).new)
+BUILD_INPUTS := pyproject.toml CMakeLists.txt $(MODULES) $(shell find cpp -name '*.cpp' -o -name '*.hpp' -o -name 'CMakeLists.txt' 2>/dev/null)
 DEMO_OUT ?= runs/demo
 
 .PHONY: demo test lint format bench validate clean system-deps
