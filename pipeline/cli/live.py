@@ -6,19 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pipeline.cli.app import app
-
-
-def _live_map(items: list[str], option: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for item in items:
-        cam, sep, value = item.partition("=")
-        if not sep or not cam.strip() or not value.strip():
-            raise ValueError(f"{option} takes CAMERA=VALUE, got {item!r}")
-        if cam.strip() in out:
-            raise ValueError(f"{option}: camera {cam.strip()!r} given twice")
-        out[cam.strip()] = value.strip()
-    return out
+from pipeline.cli.app import _cam_map, app
 
 
 @app.command("live")
@@ -108,11 +96,11 @@ def live_cmd(
         setup = replay_setup(src.rec)
         warmup = first_frame(src.rec)
     elif source in ("aravis", "opencv"):
-        cams = _live_map(inputs, "--input")
+        cams = _cam_map(inputs, "--input")
         if not cams or rig is None or catheter is None:
             raise ValueError(f"--source {source} needs --input CAMERA=..., --rig and --catheter")
         setup = setup_from_files(
-            rig, catheter, _live_map(background, "--background"), list(cams), frame_rate_hz or 30.0
+            rig, catheter, _cam_map(background, "--background"), list(cams), frame_rate_hz or 30.0
         )
         options = {"frame_rate_hz": frame_rate_hz} if source == "aravis" else {}
         src = open_source(source, cams, **options)
