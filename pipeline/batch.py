@@ -173,9 +173,7 @@ def vision_chunk(
             f"vision returned {len(out)} outputs for {len(indices)} frames "
             f"({indices[0]}..{indices[-1]})"
         )
-    bg = chain.background
-    notes = [] if bg is None else [f"background of camera {c!r} learnt from the frames: {t}" for c, t in bg.notes.items()]  # fmt: skip
-    return list(out), time.perf_counter() - t0, start, notes
+    return list(out), time.perf_counter() - t0, start, chain.background_notes
 
 
 def sequence_and_finish(

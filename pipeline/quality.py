@@ -146,13 +146,12 @@ def reprojection(
     z = camera.to_camera(C)[:, 2]
     f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
-    on_magnet = s >= s[-1] - catheter.magnet_length_m
+    # the magnet from sample k on; each part includes the joint sample k - 1 .. k
+    k = int(np.searchsorted(s, s[-1] - catheter.magnet_length_m))
     parts = []
-    for sel, radius_m in ((~on_magnet, catheter.body_radius_m), (on_magnet, catheter.magnet_radius_m)):  # fmt: skip
-        sel = sel.copy()
-        if sel.any() and sel.sum() < len(sel):  # join the parts: each includes the joint
-            k = int(np.flatnonzero(on_magnet)[0])
-            sel[max(k - 1, 0) : k + 1] = True
+    for lo, hi, radius_m in ((0, k + 1, catheter.body_radius_m), (max(k - 1, 0), len(s), catheter.magnet_radius_m)):  # fmt: skip
+        sel = np.zeros(len(s), bool)
+        sel[lo:hi] = True
         zs = z[sel & (z > 0)]
         if zs.size:
             parts.append((sel & ok, float(f * radius_m / max(float(zs.min()), 1e-9))))

@@ -63,8 +63,7 @@ def run_recording(
 def background_notes(rec, chain: VisionChain, logger: Logger) -> list[str]:
     """How a learnt background was made and repaired, per camera: never silent (console,
     the MCAP's /log, summary.json's notes)."""
-    notes = [] if chain.background is None else list(chain.background.notes.items())
-    out = [f"background of camera {cam!r} learnt from the frames: {text}" for cam, text in notes]
+    out = chain.background_notes
     for message in out:
         _log.warning("%s: %s", rec.name, message)
         logger.log(_first_t_ns(rec), "warning", message)

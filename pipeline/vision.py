@@ -121,6 +121,13 @@ class VisionChain:
             bg = BackgroundModel.from_recording(rec, config.segmentation)
         return cls(config, rec.rig, list(rec.cameras), rec.catheter, rec.T_world_base, bg)
 
+    @property
+    def background_notes(self) -> list[str]:
+        """How a learnt background was made and repaired, per camera (empty for a
+        recording's own background images): a run says it, never uses it silently."""
+        notes = {} if self.background is None else self.background.notes
+        return [f"background of camera {c!r} learnt from the frames: {t}" for c, t in notes.items()]
+
     # ------------------------------------------------------------------------- the steps
 
     def segment(self, frame: Frame) -> Silhouettes:
