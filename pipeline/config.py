@@ -134,6 +134,32 @@ class SegmentationConfig(_Section):
         description="keep another component only if its mean contrast is at "
         "least this share of the body's (a detached shadow is fainter)",
     )
+    translucent_cnr: float = Field(
+        5.0,
+        ge=0,
+        description="with a tube prior, a body whose contrast-to-noise per pixel is below this "
+        "is taken as a translucent tube (contrast ~ its chord, fading to 0 at the rim): edges "
+        "at translucent_edge_fraction of the peak within a tube width (0 = off)",
+    )
+    translucent_edge_fraction: float = Field(
+        0.2,
+        gt=0,
+        lt=0.5,
+        description="a translucent tube's edge: this share of the peak difference within a "
+        "tube width (a chord's level at its rim once blurred; a step's would be 0.5)",
+    )
+    translucent_edge_sigma_px: float = Field(
+        2.0,
+        ge=0,
+        description="a translucent tube's difference is smoothed by at least this Gaussian "
+        "sigma (px): its rim lies at ~2 sigma of the smoothed noise",
+    )
+    translucent_k_pixel: float = Field(
+        3.0,
+        gt=0,
+        description="a translucent tube's full-resolution threshold, in units of the smoothed "
+        "pixel noise (k_pixel for other bodies)",
+    )
     blur_px: int = Field(
         0, ge=0, description="Gaussian blur kernel (odd px, 0 = off) before the threshold"
     )
@@ -519,6 +545,17 @@ class LoggingConfig(_Section):
     jpeg_quality: int = Field(80, ge=1, le=100)
 
 
+class RunConfig(_Section):
+    """How ``cathtrack run`` executes (pipeline/run.py); the results do not depend on it."""
+
+    threads: int = Field(
+        0,
+        ge=0,
+        description="vision-pass threads, each with its own chain, on frames in parallel when "
+        "frames are independent ([tracking] warm_start off); 0 = the cores this process may use",
+    )
+
+
 class Config(_Section):
     """The effective configuration of a run."""
 
@@ -532,6 +569,7 @@ class Config(_Section):
     prbm: PrbmConfig = PrbmConfig()
     observers: ObserverConfig = ObserverConfig()
     logging: LoggingConfig = LoggingConfig()
+    run: RunConfig = RunConfig()
     report: bool = Field(True, description="write report.html with plots into the run folder")
 
     @classmethod

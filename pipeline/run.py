@@ -53,6 +53,7 @@ def run_recording(
     logger_factory: Callable[[Path, Config], Logger] | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    threads: int | None = None,
 ) -> dict:
     """Both passes on this machine, logging every stage; returns summary.json's content.
 
@@ -69,8 +70,13 @@ def run_recording(
     writes results.csv and summary.json of the finished frames (``"status": "partial"``,
     vision rows only: the estimators need every frame), then re-raises
     (``KeyboardInterrupt``, ``SystemExit(128 + signum)``, the exception).
+
+    ``threads`` (default ``[run] threads``; 0 = the cores): the vision pass on that many
+    frames at once (:func:`_vision_pass`), the same files whatever the number; it does not
+    enter the config (config.toml, the fingerprint), as the results do not depend on it.
     """
     config = config or Config()
+    n_threads = vision_threads(config, threads)
     rec = open_run_recording(recording_path)  # a bad recording fails before the folder exists
     chain = VisionChain.from_recording(rec, config)  # backgrounds, carving box, rig: likewise
     out = Path(out_dir)
@@ -87,12 +93,16 @@ def run_recording(
                 with _progress(rec, progress, "vision") as advance:
                     frames = _prefetched(rec)
                     try:
-                        for frame in frames:
+                        for item, calls in _vision_pass(chain, frames, logger, n_threads):
                             # A signal waits for the frame's end: a frame is logged whole or not
                             # at all, and an exception raised by the handler inside a compiled
                             # kernel would come out as numba's SystemError instead.
                             with stop.deferred():
-                                v = chain.process(frame, logger)
+                                if calls is None:  # one thread: the chain runs right here
+                                    v = chain.process(item, logger)
+                                else:  # a worker's output, its logging in the frame's order
+                                    v = item
+                                    calls.replay(logger)
                                 log_vision(logger, v)
                                 vision.append(v)
                                 if end_frame is not None:
@@ -287,6 +297,115 @@ def default_logger(out: Path, config: Config) -> Logger:
     from pipeline.logger.mcap import McapLogger
 
     return McapLogger(out / "run.mcap", config.logging)
+
+
+def vision_threads(config: Config, threads: int | None = None) -> int:
+    """The vision pass's thread count: ``threads``, else ``[run] threads``; 0 = the cores
+    this process may run on. One with ``[tracking] warm_start``: a frame then starts from the
+    one before, so frames cannot run side by side."""
+    n = config.run.threads if threads is None else int(threads)
+    if n < 0:
+        raise ValueError(f"threads must be >= 0 (0 = all cores), got {n}")
+    if n == 0:
+        from pipeline.carving import default_threads
+
+        n = default_threads()
+    return 1 if config.tracking.warm_start else max(1, n)
+
+
+def _vision_pass(chain: VisionChain, frames: Iterable, logger: Logger, threads: int):
+    """``(frame, None)`` per frame for one thread (the caller runs the chain), else
+    ``(VisionOutput, FrameLog)`` in frame order from ``threads`` worker threads.
+
+    Why threads: the fast store decodes a pair in a few ms, so a one-thread run leaves the
+    second core idle; the chain's kernels (numba ``nogil``, OpenCV, the C++ carver) release
+    the GIL. Each worker has its own chain (:meth:`_chain_copy`): nothing a frame leaves in a
+    chain reaches another frame. A worker logs into a :class:`FrameLog`, which the caller
+    replays on the run's logger in frame order, so run.mcap gets the same messages in the
+    same order as from one thread. At most ``2 * threads`` frames are in flight. Leaving early
+    (an interrupt, an error) cancels the frames not started and waits for those running.
+    """
+    if threads <= 1:
+        for frame in frames:
+            yield frame, None
+        return
+    import queue
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    idle: queue.SimpleQueue = queue.SimpleQueue()
+    for c in [chain, *(_chain_copy(chain) for _ in range(threads - 1))]:
+        idle.put(c)
+
+    def work(frame):
+        c = idle.get()  # never waits: as many chains as workers
+        try:
+            calls = FrameLog(logger)
+            return c.process(frame, calls), calls
+        finally:
+            idle.put(c)
+
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="cathtrack-vision")
+    pending: deque = deque()
+    try:
+        for frame in frames:
+            pending.append(pool.submit(work, frame))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for f in pending:
+            f.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _chain_copy(chain: VisionChain) -> VisionChain:
+    """A second chain of the same config, rig, catheter and background (shared, read only:
+    the background model is not rebuilt), with its own per-frame state."""
+    return VisionChain.from_config(
+        chain.config,
+        chain.rig,
+        chain.catheter,
+        chain.T_world_base,
+        chain.background,
+        chain.cameras,
+    )
+
+
+class FrameLog:
+    """A frame's logging calls, kept while a worker thread runs its chain and replayed later
+    on the run's logger (:meth:`replay`) by the thread that owns it. ``wants_image`` is asked
+    of that logger: with the frame's index, as the chain asks it, the answer depends on the
+    index alone. Masks and points are copied: a later frame must not change what is logged."""
+
+    def __init__(self, logger: Logger) -> None:
+        self._logger = logger
+        self.calls: list[tuple[str, tuple, dict]] = []
+
+    def wants_image(self, t_ns: int, frame_index: int | None = None) -> bool:
+        return self._logger.wants_image(t_ns, frame_index)
+
+    def image(self, t_ns, camera, image, kind="image", frame_index=None) -> None:
+        if kind == "mask":
+            image = np.array(image, copy=True)
+        self.calls.append(("image", (t_ns, camera, image, kind, frame_index), {}))
+
+    def points(self, topic, t_ns, points_world) -> None:
+        self.calls.append(("points", (topic, t_ns, np.array(points_world, copy=True)), {}))
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+
+        def record(*args, **kwargs) -> None:
+            self.calls.append((name, args, kwargs))
+
+        return record
+
+    def replay(self, logger: Logger) -> None:
+        for name, args, kwargs in self.calls:
+            getattr(logger, name)(*args, **kwargs)
 
 
 def _first_t_ns(rec) -> int:

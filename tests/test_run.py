@@ -399,3 +399,47 @@ def test_an_existing_run_folder_is_refused_unless_overwrite(recording, complete_
     run_recording(recording, out, _config(), progress=False, overwrite=True)
     assert not (out / "compliance.yaml").exists()  # not mixed into the new run
     assert _rows(out) == _rows(complete_run[0])
+
+
+def _mcap_messages(path):
+    """run.mcap's messages as (topic, log time, content), stage timings left out (wall
+    clock); point clouds and images by their bytes."""
+    from pipeline.logger.reader import iter_decoded
+
+    out = []
+    for topic, t, m in iter_decoded(path):
+        if topic == "/timing":
+            continue
+        if isinstance(m, dict):
+            m = {k: v for k, v in m.items() if k != "timings_s"}
+        elif hasattr(m, "SerializeToString"):
+            m = m.SerializeToString(deterministic=True)
+        out.append((topic, t, m))
+    return out
+
+
+def test_the_run_gives_the_same_files_with_any_thread_count(recording, tmp_path):
+    """Frames on two and three threads, each with its own chain: results.csv byte for byte,
+    summary.json but for the timings, run.mcap's messages in the same order (a frame's
+    logging is replayed in frame order), config.toml (the thread count is not config)."""
+    from pipeline.run import vision_threads
+
+    one = tmp_path / "one"
+    run_recording(recording, one, _config(), progress=False, threads=1)
+    for n in (2, 3):
+        out = tmp_path / f"t{n}"
+        summary = run_recording(recording, out, _config(), progress=False, threads=n)
+        assert (out / "results.csv").read_bytes() == (one / "results.csv").read_bytes()
+        assert (out / "config.toml").read_bytes() == (one / "config.toml").read_bytes()
+        s1 = json.loads((one / "summary.json").read_text())
+        assert {k: v for k, v in summary.items() if k != "timings"} == {
+            k: v for k, v in s1.items() if k != "timings"
+        }
+        assert set(summary["timings"]) == set(s1["timings"])
+        assert _mcap_messages(out / "run.mcap") == _mcap_messages(one / "run.mcap")
+    assert vision_threads(_config(), 3) == 3
+    warm = _config()
+    warm.tracking.warm_start = True  # each frame starts from the one before: one thread
+    assert vision_threads(warm, 3) == 1
+    with pytest.raises(ValueError, match="threads must be >= 0"):
+        vision_threads(_config(), -1)

@@ -198,6 +198,13 @@ def run_cmd(
     field_topic: str | None = _FIELD_TOPIC_OPT,
     rig: Path | None = _RIG_OPT,
     catheter: Path | None = _CATHETER_OPT,
+    threads: int | None = typer.Option(
+        None,
+        "--threads",
+        min=0,
+        help="frames through the vision chain at once (default [run] threads; 0 = the cores); "
+        "the results are the same with any number",
+    ),
 ) -> None:
     """Track shape and tip in every frame of a recording; write the run folder.
 
@@ -223,7 +230,9 @@ def run_cmd(
         cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(update={"mcap": False})})
     source = _recording_source(recording, image_topic, field_topic, rig, catheter)
     try:
-        summary = run_recording(source, out, cfg, progress=not quiet, overwrite=overwrite)
+        summary = run_recording(
+            source, out, cfg, progress=not quiet, overwrite=overwrite, threads=threads
+        )
     except (KeyboardInterrupt, SystemExit) as e:
         code = 130 if isinstance(e, KeyboardInterrupt) else e.code
         if not isinstance(code, int) or code < 128:
