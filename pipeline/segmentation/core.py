@@ -32,6 +32,7 @@ from pipeline.segmentation.stats import (
     grey_u8,
     mono,
 )
+from pipeline.segmentation.translucent import chord_cut, signed_diff
 from pipeline.types import Silhouettes
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1 and y1 exclusive)
@@ -181,6 +182,20 @@ def segment_one(
     s_max = cfg.max_edge_sigma_px
     if prior is not None:
         s_max = min(s_max, prior.tube_width_px / 6.0)
+    # a translucent tube (module docstring): its contrast is its chord, ~a sqrt(1 - t^2)
+    # across it, so half the peak lies 13 % of the radius inside the rim (2 px on the body, 6
+    # on the magnet at BigMag's scale); its edge is at a lower share of the peak of a wider
+    # window, on a difference smoothed enough for that share to clear the noise
+    hp = cfg.half_max_px
+    translucent = (
+        prior is not None
+        and cfg.threshold_mode == "noise"
+        and hp > 0
+        and contrast < cfg.translucent_cnr * sigma
+    )
+    if translucent:
+        s_edge = max(s_edge, cfg.translucent_edge_sigma_px)
+        hp = max(hp, math.ceil(prior.tube_width_px))
     s_edge = min(s_edge, s_max)
     if s_edge < 0.5:
         s_edge = 0.0
@@ -188,7 +203,7 @@ def segment_one(
     # steps read around it (_work_margin); the box's margin is for the shadow's block steps.
     # Why: the box is ~2-3x the area of the pixels that matter, and every full-resolution pass
     # over it cost ~0.1-0.3 ms. The results inside are those of the whole box (module notes)
-    (wx0, wy0, wx1, wy1), (ox, oy) = _work_box(near, f, (x0, y0, x1, y1), prior, cfg, s_edge)
+    (wx0, wy0, wx1, wy1), (ox, oy) = _work_box(near, f, (x0, y0, x1, y1), prior, cfg, s_edge, hp)
     # each work-box pixel's block of the box (OpenCV's nearest-neighbour map: a block's
     # figures are looked up, not resized to pixels)
     ymap = nearest_map(near.shape[0], y1 - y0)[wy0 - y0 : wy1 - y0]
@@ -200,20 +215,31 @@ def segment_one(
         sigma_s = sigma
         if s_edge > 0:
             sigma_s *= min(1.0, gaussian_noise_gain(s_edge) * max(st.correlation, 1.0))
-        weak = max(cfg.k_pixel * sigma_s, cfg.min_weak_dn)
+        k_px = cfg.translucent_k_pixel if translucent else cfg.k_pixel
+        weak = max(k_px * sigma_s, cfg.min_weak_dn)
     else:
         weak = weak_c
-    ic, bgc = img[wy0:wy1, wx0:wx1], bg[wy0:wy1, wx0:wx1]
-    d, raw = box_diff(
-        ic, bgc, st.gain, st.offset_dn, st.applied, weak, near, ymap, xmap, s_edge == 0
-    )
+    if translucent:
+        # the signed difference (the tube's polarity from the coarse foreground): smoothed,
+        # |difference| keeps ~0.8 sigma of noise everywhere, ~a third of the contrast
+        polarity = float(np.median((ic - bc)[coarse]))
+        box = (wx0, wy0, wx1, wy1)
+        d = signed_diff(g_img, prep["grey"], box, st.gain, st.offset_dn, st.applied, polarity)
+        raw = None
+    else:
+        ic, bgc = img[wy0:wy1, wx0:wx1], bg[wy0:wy1, wx0:wx1]
+        d, raw = box_diff(
+            ic, bgc, st.gain, st.offset_dn, st.applied, weak, near, ymap, xmap, s_edge == 0
+        )
     if s_edge > 0:
         k = 2 * math.ceil(3 * s_edge) + 1
         ds = cv2.GaussianBlur(d, (k, k), s_edge, borderType=cv2.BORDER_REPLICATE)
         raw = threshold_near(ds, weak, near, ymap, xmap)
     else:
         ds = d
-    if cfg.half_max_px > 0:
+    if translucent:  # the edge of the chord (translucent.py)
+        chord_cut(raw, ds, prior.tube_width_px, s_edge, cfg.translucent_edge_fraction)
+    elif cfg.half_max_px > 0:
         shadow = None
         if R > cfg.half_max_px and prior is not None:
             shadow = _shadow_cut(raw, dc[by0:by1, bx0:bx1], f, R, prior.tube_width_px, (ox, oy))
@@ -225,12 +251,11 @@ def segment_one(
         # shadow). The level outside is the least difference within half_max_px, if below
         # half the peak (else it is the body itself, or the magnet beside it). Both in one
         # compiled pass (kernels.half_max_cut)
-        hk = 2 * cfg.half_max_px + 1
+        hk = 2 * hp + 1
         # the filters only over the foreground's box grown by their reach (a window there
         # holds what it holds in the work box; a numpy view is its own image to OpenCV)
         rx, ry, rw, rh = cv2.boundingRect(raw)
         if rw:
-            hp = cfg.half_max_px
             ya, yb = max(ry - hp, 0), min(ry + rh + hp, raw.shape[0])
             xa, xb = max(rx - hp, 0), min(rx + rw + hp, raw.shape[1])
             dsc, ym, xm = ds[ya:yb, xa:xb], ymap[ya:yb], xmap[xa:xb]
@@ -273,6 +298,7 @@ def segment_one(
             "gain": float(st.gain),
             "offset_dn": float(st.offset_dn),
             "edge_sigma_px": float(s_edge),
+            "translucent": 1.0 if translucent else 0.0,
         }
     )
     q["cnr"] = q.pop("_mean_contrast_dn", float("nan")) / sigma
@@ -363,19 +389,22 @@ def _floor_in_zone(ds, zone, ymap, xmap, hp: int) -> np.ndarray:
     return floor
 
 
-def _work_margin(f: int, prior: TubePrior | None, cfg: SegmentationConfig, s_edge: float) -> int:
+def _work_margin(
+    f: int, prior: TubePrior | None, cfg: SegmentationConfig, s_edge: float, hp: int | None = None
+) -> int:
     """How far (px, a multiple of f) from the pixels that can be kept (the blocks ``near`` the
     coarse foreground) the full-resolution steps read: the half-maximum window and the
     smoothing's kernel under it; the tube closing's reach and its ~2 px smoothing
     (_close_tube, with a ring of background outside it); the morphology."""
     kr = math.ceil(3 * s_edge) if s_edge > 0 else 0
-    m = max(cfg.half_max_px + kr, 2 * (cfg.open_px + cfg.close_px) + 2)
+    hp = cfg.half_max_px if hp is None else hp
+    m = max(hp + kr, 2 * (cfg.open_px + cfg.close_px) + 2)
     if prior is not None and cfg.tube_close_fraction > 0:
         m = max(m, math.ceil(cfg.tube_close_fraction * prior.tube_width_px) + 6 + 4)
     return -(-(m + 2) // f) * f
 
 
-def _work_box(near, f, box, prior, cfg, s_edge):
+def _work_box(near, f, box, prior, cfg, s_edge, hp=None):
     """The work box (x0, y0, x1, y1 px) inside ``box`` and its offset (x, y) in blocks: the
     bounding box of ``near`` (blocks of the box) grown by _work_margin, when the box is whole
     blocks of an even f (else the box itself: its block-to-pixel maps are not a plain
@@ -385,7 +414,7 @@ def _work_box(near, f, box, prior, cfg, s_edge):
     if (x1 - x0) != wb * f or (y1 - y0) != hb * f or f % 2:
         return box, (0, 0)  # (an odd f: the tube closing's half-resolution grid would move)
     ax, ay, aw, ah = cv2.boundingRect(near)
-    g = _work_margin(f, prior, cfg, s_edge) // f
+    g = _work_margin(f, prior, cfg, s_edge, hp) // f
     bx0, by0 = max(ax - g, 0), max(ay - g, 0)
     bx1, by1 = min(ax + aw + g, wb), min(ay + ah + g, hb)
     return (x0 + bx0 * f, y0 + by0 * f, x0 + bx1 * f, y0 + by1 * f), (bx0, by0)
@@ -411,6 +440,7 @@ def _empty_quality(sigma: float, st: FrameStats | None) -> dict[str, float]:
         "gain": nan if st is None else float(st.gain),
         "offset_dn": nan if st is None else float(st.offset_dn),
         "edge_sigma_px": 0.0,
+        "translucent": 0.0,
     }
 
 
