@@ -493,7 +493,10 @@ class TrackingConfig(_Section):
         48, ge=8, description="segment only the previous silhouettes' boxes grown by this"
     )
     full_every: int = Field(
-        30, ge=1, description="the full chain on every N-th frame even when tracking holds"
+        30,
+        ge=1,
+        description="each tracked frame searches 1/N of the images (a stripe of rows) outside "
+        "the boxes, the whole image every N frames; silhouette found there runs the full chain",
     )
 
 

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from pipeline.carving import Grid, carve
@@ -28,7 +29,8 @@ from pipeline.fitting import fit_links, linkfit_from_centerline, linkfit_from_jo
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.quality import Assessment, assess, mask_box
-from pipeline.segmentation import BackgroundModel, segment, tube_prior
+from pipeline.segmentation import BackgroundModel, segment, segment_one, tube_prior
+from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
 
@@ -90,6 +92,7 @@ class VisionChain:
         self.grid = Grid(np.array(c.lo_m), np.array(c.hi_m), c.voxel_m)
         self.cameras = list(self.cameras)
         self._track: _Track | None = None  # the last good frame ([tracking] warm_start)
+        self._coarse_bg: dict = {}  # (camera, id, f) -> (background, its block means)
 
     @classmethod
     def from_config(
@@ -292,26 +295,30 @@ class VisionChain:
     def _warm_start(self, frame: Frame, log: Logger, timer: StageTimer, keep_images: bool):
         """The frame refined from the previous frame's shape inside the previous silhouettes'
         boxes ([tracking] warm_start), or None when the full chain must run: no good previous
-        frame, the N-th frame, the catheter at a box's edge (it moved out), a refused
-        refinement, or a frame that is not ``ok``. What is kept from a full-chain frame is
-        only its final shape and boxes, so a warm frame is as good as its refinement."""
+        frame, the catheter at a box's edge (it moved out), silhouette found outside the
+        boxes (this frame's stripe, :meth:`_search_stripe`), a refused refinement, or a frame
+        that is not ``ok``. What is kept from a full-chain frame is only its final shape and
+        boxes, so a warm frame is as good as its refinement."""
         tr, cfg = self._track, self.config.tracking
         if not cfg.warm_start or tr is None or frame.status != "ok" or not frame.images:
             return None
-        if tr.since_full + 1 >= cfg.full_every or self.background is None:
+        if self.background is None:
             return None
+        backgrounds = self.background.for_frame(frame)
         try:
             with timer("segmentation"):
-                sil = segment(
-                    frame.images,
-                    self.background.for_frame(frame),
-                    self.config.segmentation,
-                    roi=tr.boxes,
-                )
+                sil = segment(frame.images, backgrounds, self.config.segmentation, roi=tr.boxes)
         except ValueError:
             return None
         if any(_touches_box(sil.masks[c], tr.boxes[c]) for c in self.cameras):
             return None  # the catheter reaches the box's edge: search the whole image
+        with timer("search"):
+            # Why a stripe and not the whole image every N-th frame: that frame cost the full
+            # chain (~2x a tracked frame), which alone put ~3 % of a 60 fps stream past its
+            # latency budget; a stripe costs ~0.1 ms a frame and covers the image as often
+            found = self._search_stripe(frame, sil, backgrounds, tr)
+        if found:
+            return None  # silhouette outside the boxes: the full chain looks at it
         ref = self.refine(tr.fit, sil.masks, timer=timer)
         if ref.reasons or ref.centerline is None:
             return None
@@ -327,6 +334,81 @@ class VisionChain:
             out = replace(out, previews=previews)
         self._remember(out, sil, ref, full=False)
         return out, VisionTrace(sil, None, None, tr.fit, ref)
+
+    def _search_stripe(self, frame: Frame, sil: Silhouettes, backgrounds, tr: _Track) -> bool:
+        """Whether this frame's stripe of each image, outside the tracking boxes, holds
+        silhouette the full frame's segmentation would find ([tracking] full_every = N: the
+        k-th tracked frame searches rows k mod N of N stripes, so the whole image is searched
+        every N frames). The ROI misses what is not connected to the tracked silhouette (a
+        magnet cut off by a highlight, the catheter re-entering the view elsewhere).
+
+        A cheap screen first: f x f block means of the stripe against the background's, with
+        this frame's gain and offset (the ROI segmentation measured them on the whole image),
+        at half the lowest seed threshold the segmentation can use (its block noise is at
+        least the pixel noise / f), so that it never misses what segmentation would seed.
+        Only a block above it runs the segmentation itself on that part of the stripe (the
+        thresholds are the full frame's, pipeline/segmentation: ``roi``)."""
+        n = self.config.tracking.full_every
+        seg = self.config.segmentation
+        k = tr.since_full % n
+        for cam in self.cameras:
+            img, bg = frame.images[cam], backgrounds.get(cam)
+            if bg is None:
+                return True  # no background to compare with: let the full chain decide
+            H, W = img.shape[:2]
+            f = seg.coarse_factor if min(H, W) >= 4 * seg.coarse_factor else 1
+            y0, y1 = (k * H // n) // f * f, ((k + 1) * H // n) // f * f
+            if k == n - 1:
+                y1 = H // f * f
+            if y1 - y0 < f:
+                continue
+            bx0, by0, bx1, by1 = tr.boxes[cam]
+            if y1 <= by0 or y0 >= by1:
+                spans = [(0, W // f * f)]
+            else:  # the box is the ROI's: only what lies left and right of it
+                spans = [(0, bx0 // f * f), (-(-bx1 // f) * f, W // f * f)]
+            thr = self._screen_threshold(sil.quality, cam, f)
+            gain = sil.quality.get(f"{cam}_gain", float("nan"))
+            offset = sil.quality.get(f"{cam}_offset_dn", float("nan"))
+            if not (np.isfinite(gain) and np.isfinite(offset)):
+                gain, offset = 1.0, 0.0
+            for x0, x1 in spans:
+                if x1 - x0 < f:
+                    continue
+                box = (x0, y0, x1, y1)
+                ic = _block_means(img, box, f)
+                bc = self._coarse_background(cam, bg, f)[y0 // f : y1 // f, x0 // f : x1 // f]
+                if not np.any(np.abs(ic - (np.float32(gain) * bc + np.float32(offset))) > thr):
+                    continue
+                prior = (backgrounds.priors or {}).get(cam)
+                try:
+                    mask, _q = segment_one(img, bg, seg, cam, prior=prior, roi=box)
+                except ValueError:
+                    return True  # the full chain says what is wrong with the frame
+                if mask.any():
+                    return True
+        return False
+
+    def _coarse_background(self, cam: str, bg: np.ndarray, f: int) -> np.ndarray:
+        """The background's f x f block means (float32), made once per background image."""
+        key = (cam, id(bg), f)
+        cached = self._coarse_bg.get(key)
+        if cached is None or cached[0] is not bg:
+            H, W = bg.shape[:2]
+            cached = (bg, _block_means(bg, (0, 0, W // f * f, H // f * f), f))
+            self._coarse_bg[key] = cached
+        return cached[1]
+
+    def _screen_threshold(self, quality: Mapping[str, float], cam: str, f: int) -> float:
+        """Half the lowest block-mean seed threshold of the segmentation (DN)."""
+        seg = self.config.segmentation
+        if seg.threshold_mode != "noise":
+            return 0.5 * seg.threshold  # fixed, and otsu's is never below it
+        sigma = quality.get(f"{cam}_noise_dn", float("nan"))
+        if not np.isfinite(sigma):
+            return 0.5 * seg.min_strong_dn
+        sigma = min(sigma, seg.max_noise_dn)
+        return 0.5 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
 
     def _remember(self, out: VisionOutput, sil, ref, *, full: bool) -> None:
         """Keep a good frame's shape and boxes for the next frame's warm start."""
@@ -382,7 +464,7 @@ class _Track:
 
     fit: LinkFit  # its final (refined) shape
     boxes: dict[str, tuple[int, int, int, int]]  # per camera (x0, y0, x1, y1) px
-    since_full: int  # frames since the last full-chain frame
+    since_full: int  # frames tracked since the last full-chain frame (the search's stripe)
 
 
 def _grown_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | None:
@@ -392,6 +474,16 @@ def _grown_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | 
         return None
     H, W = mask.shape
     return (max(x - margin_px, 0), max(y - margin_px, 0), min(x + w + margin_px, W), min(y + h + margin_px, H))  # fmt: skip
+
+
+def _block_means(image: np.ndarray, box: tuple[int, int, int, int], f: int) -> np.ndarray:
+    """The f x f block means (float32) of an image's box, aligned to f (grey, as segmented)."""
+    x0, y0, x1, y1 = box
+    a = mono(grey_u8(image[y0:y1, x0:x1], "image")).astype(np.float32)
+    if f == 1:
+        return a
+    # INTER_AREA at an integer factor is the exact block mean
+    return cv2.resize(a, ((x1 - x0) // f, (y1 - y0) // f), interpolation=cv2.INTER_AREA)
 
 
 def _touches_box(mask: np.ndarray, box: tuple[int, int, int, int]) -> bool:

@@ -4,6 +4,7 @@ frame-to-frame warm start tracks as well as the full chain."""
 from __future__ import annotations
 
 import ast
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -89,8 +90,9 @@ def test_warm_start_tracks_consecutive_frames_as_well_as_the_full_chain(helix):
     cfg.tracking.full_every = 8
     warm, n_warm = _errors_mm(VisionChain.from_recording(rec, cfg), frames)
     assert n_full == 0
-    # the first frame and every 8th run the full chain; the others start from the last shape
-    assert n_warm == len(frames) - 2
+    # only the first frame runs the full chain; the others start from the last shape (each
+    # searching an eighth of the images outside the boxes, which finds nothing here)
+    assert n_warm == len(frames) - 1
     assert np.sqrt(np.mean(warm**2)) <= np.sqrt(np.mean(full**2)) + 0.002  # mm
     assert warm.max() < 0.05
 
@@ -98,8 +100,6 @@ def test_warm_start_tracks_consecutive_frames_as_well_as_the_full_chain(helix):
 def test_warm_start_falls_back_when_the_catheter_leaves_the_boxes(helix):
     """The catheter reaching a box's edge (it moved out of the last silhouettes' boxes) runs
     the full chain, whose tip equals the untracked chain's."""
-    from dataclasses import replace
-
     rec = open_recording(helix)
     cfg = Config()
     cfg.tracking.warm_start = True
@@ -112,3 +112,41 @@ def test_warm_start_falls_back_when_the_catheter_leaves_the_boxes(helix):
     ref = VisionChain.from_recording(rec, Config()).process(rec.frame(1))
     assert "warm_start" not in v.metrics
     np.testing.assert_array_equal(v.fit.tip_world, ref.fit.tip_world)
+
+
+def test_a_silhouette_outside_the_boxes_is_found_by_its_stripe(helix):
+    """Something the ROI cannot see (not connected to the tracked catheter) is searched for one
+    stripe of the image a frame ([tracking] full_every = 4: rows k mod 4 of 4): the frame whose
+    stripe holds it runs the full chain, the frames before it are tracked."""
+    rec = open_recording(helix)
+    cfg = Config()
+    cfg.tracking.warm_start = True
+    cfg.tracking.full_every = 4
+    chain = VisionChain.from_recording(rec, cfg)
+    chain.process(rec.frame(0))
+    cam = chain.cameras[0]
+    H, W = rec.frame(0).images[cam].shape[:2]
+    x0, y0, x1, y1 = chain._track.boxes[cam]
+    # a dark 32 px square in stripe 2 (the third tracked frame's), away from the box
+    k = 2
+    ys = k * H // 4 + H // 8 - 16
+    xs = 40 if x0 > 120 else x1 + 40
+    assert xs + 32 < W and not (y0 - 32 <= ys < y1)
+
+    def with_blob(fr):
+        img = fr.images[cam].copy()
+        img[ys : ys + 32, xs : xs + 32] = img[ys : ys + 32, xs : xs + 32] // 3
+        return replace(fr, images={**fr.images, cam: img})
+
+    frames = [with_blob(rec.frame(i)) for i in (1, 2, 3)]
+    outs = [chain.process(fr) for fr in frames]
+    assert [bool(v.metrics.get("warm_start", 0)) for v in outs] == [True, True, False]
+    # the full chain ran on it: as the untracked chain
+    v, ref = outs[2], VisionChain.from_recording(rec, Config()).process(frames[2])
+    assert v.status == ref.status
+    if v.status == "ok":
+        np.testing.assert_array_equal(v.fit.tip_world, ref.fit.tip_world)
+    # without the square, the same frames are all tracked
+    chain3 = VisionChain.from_recording(rec, cfg)
+    chain3.process(rec.frame(0))
+    assert all(chain3.process(rec.frame(i)).metrics.get("warm_start") for i in (1, 2, 3))
