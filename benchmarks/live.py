@@ -4,7 +4,7 @@ per decoded frame.
 A simulated helix of consecutive 1936x1216 pairs (``cathtrack simulate helix``, 10 Hz, cached
 in ``runs/bench_live_helix``; or ``--recording``) is decoded into memory first (a camera
 delivers raw buffers; PNG decoding is not part of the live path) and replayed in a loop at a
-fixed rate through
+fixed rate, forwards then backwards (one continuous motion, as a camera sees it), through
 :func:`pipeline.live.session.run_session` with its default queue of 2 pairs: the acquisition
 thread stamps each pair with the host clock when it is released, the main thread runs the
 vision chain (``pipeline.vision.VisionChain``) and publishes the tip on a real ZeroMQ PUB
@@ -64,7 +64,11 @@ def session_at(
     recording: Path, rate_hz: float, seconds: float, chain, setup, record: bool, view=False
 ):
     n = max(1, round(rate_hz * seconds))
-    src = ReplaySource(recording, rate_hz=rate_hz, loop=10_000, max_frames=n, preload=True)
+    # bounce: forwards, then backwards, ... one continuous motion (a jump back to the first
+    # frame at each pass would lose the track, which a camera's stream does not do)
+    src = ReplaySource(
+        recording, rate_hz=rate_hz, loop=10_000, max_frames=n, preload=True, bounce=True
+    )
     live = LiveConfig(tip_endpoint="tcp://127.0.0.1:0", ws_port=0 if view else None, record=record)
     with tempfile.TemporaryDirectory(prefix="cathtrack-bench-live-") as tmp:
         s = run_session(src, setup, Config(), live, tmp, chain=chain, echo=lambda _m: None)

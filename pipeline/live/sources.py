@@ -75,8 +75,11 @@ class ReplaySource:
     ``speed`` scales the recording's own times; ``rate_hz`` replaces them with a fixed rate
     (benchmarks: 30 / 60 frames/s). ``preload`` decodes every frame first (a camera delivers
     raw buffers; PNG decoding, ~37 ms a 1936x1216 pair, would otherwise bound the rate).
-    ``loop`` plays the recording that many times; ``max_frames`` stops after that many.
-    Frames are renumbered 0, 1, ... in release order; the recording's own number is kept in
+    ``loop`` plays the recording that many times; ``max_frames`` stops after that many;
+    ``bounce`` (with ``preload``) plays every second pass backwards, so that a loop is one
+    continuous motion, as a camera sees it: a jump from the last frame to the first would
+    lose the tracked catheter at every pass (benchmarks/live.py). Frames are renumbered
+    0, 1, ... in release order; the recording's own number is kept in
     ``extra["source_frame"]``.
     """
 
@@ -91,6 +94,7 @@ class ReplaySource:
         loop: int = 1,
         max_frames: int | None = None,
         preload: bool = False,
+        bounce: bool = False,
         clock: Callable[[], int] = time.time_ns,
     ) -> None:
         from pipeline.recording import open_recording
@@ -103,6 +107,8 @@ class ReplaySource:
             raise ValueError(f"replay loop must be >= 1, got {loop}")
         if max_frames is not None and max_frames < 1:
             raise ValueError(f"replay max_frames must be >= 1, got {max_frames}")
+        if bounce and not preload:
+            raise ValueError("replay bounce needs preload (the frames played backwards)")
         self.path = Path(path)
         self.rec = open_recording(self.path, on_bad_frame="drop")
         if self.rec.rig is None:
@@ -110,6 +116,7 @@ class ReplaySource:
         self.cameras = list(self.rec.cameras)
         self.speed, self.rate_hz, self.loop = float(speed), rate_hz, int(loop)
         self.max_frames = max_frames
+        self.bounce = bool(bounce)
         self.clock = clock
         self._frames: list[Frame] | None = None
         if preload:
@@ -125,24 +132,27 @@ class ReplaySource:
         """The decoded frames (``preload=True``), in recording order; [] otherwise."""
         return list(self._frames or [])
 
-    def _iter_recording(self) -> Iterator[Frame]:
-        return iter(self._frames) if self._frames is not None else iter(self.rec)
+    def _iter_recording(self, backwards: bool = False) -> Iterator[Frame]:
+        if self._frames is None:
+            return iter(self.rec)
+        return reversed(self._frames) if backwards else iter(self._frames)
 
     def read(self, stop: threading.Event) -> Iterator[Frame]:
         released = 0
         wall0 = time.monotonic()
         offset_s = 0.0  # recording time of the passes before this one
-        for _ in range(self.loop):
+        for n_pass in range(self.loop):
+            backwards = self.bounce and n_pass % 2 == 1
             t_first = t_last = None
-            for fr in self._iter_recording():
+            for fr in self._iter_recording(backwards):
                 if stop.is_set() or (self.max_frames is not None and released >= self.max_frames):
                     return
                 t_first = fr.t_ns if t_first is None else t_first
                 t_last = fr.t_ns
                 if self.rate_hz is not None:
                     due = wall0 + released / self.rate_hz
-                else:
-                    due = wall0 + (offset_s + (fr.t_ns - t_first) / 1e9) / self.speed
+                else:  # a backward pass' times count from its first (the recording's last)
+                    due = wall0 + (offset_s + abs(fr.t_ns - t_first) / 1e9) / self.speed
                 delay = due - time.monotonic()
                 if delay > 0 and stop.wait(delay):
                     return
@@ -156,7 +166,7 @@ class ReplaySource:
                 return
             # the next pass starts one frame period after this one's last frame
             period_s = 1.0 / float(self.rec.frame_rate_hz)
-            offset_s += (t_last - t_first) / 1e9 + period_s
+            offset_s += abs(t_last - t_first) / 1e9 + period_s
 
     def close(self) -> None:
         self._frames = None
