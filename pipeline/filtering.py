@@ -523,7 +523,7 @@ def _slope_weights(k_max: int = 6) -> np.ndarray:
 _SLOPE_WEIGHTS = _slope_weights()
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
     """Indices of the points within r of p (as cKDTree.query_ball_point) into out; count.
 
@@ -541,7 +541,7 @@ def _nb_ball(P, x_sorted, p0, p1, p2, r, out):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _track_centerline_nb(
     P_in,
     slope_weights,
@@ -722,7 +722,7 @@ def _track_distance_fast(P: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.n
     return _track_distance_nb(P, C, nearest_sample_nb(P, C))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _track_distance_nb(P, C, nearest):
     """The foot points of :func:`_track_distance` on the two segments at each point's nearest
     centre ``nearest``."""
@@ -755,7 +755,7 @@ def _track_distance_nb(P, C, nearest):
     return best_d, best_s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _uf_root(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]  # path halving
@@ -763,7 +763,7 @@ def _uf_root(parent, i):
     return i
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _components_nb(q):
     """26-connected components of the cells ``q`` (N, 3), non-negative: labels 0..n-1 of the
     points, numbered in raster (C) order of each component's first cell in the dense box, as

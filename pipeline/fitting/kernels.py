@@ -34,7 +34,7 @@ from pipeline.fitting.kernels_centerline import (  # noqa: F401
 # (:mod:`pipeline.fitting.march_reference`).
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nb_direction(P, idx, Q, u):
     k = idx.size
     c = np.zeros(3)
@@ -60,7 +60,7 @@ def _nb_direction(P, idx, Q, u):
     return c, v
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nb_perp(P, idx, c, v):
     out = np.empty(idx.size)
     for i in range(idx.size):
@@ -70,7 +70,7 @@ def _nb_perp(P, idx, c, v):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def march_nb(P, start, u0, step, min_pts, trim, max_len, tube_r_m):
     n = P.shape[0]
     used = np.zeros(n, dtype=np.bool_)
@@ -139,7 +139,7 @@ def march_nb(P, start, u0, step, min_pts, trim, max_len, tube_r_m):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def circle_gauss_newton_nb(x, y, cx, cy, r):
     """Geometric circle fit in the plane from a start (cx, cy, r): Gauss-Newton on the normal
     equations of the residuals rho_i - r, Jacobian rows -(ux_i, uy_i, 1) (compiled: a fit
@@ -177,7 +177,7 @@ def circle_gauss_newton_nb(x, y, cx, cy, r):
     return cx, cy, r
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def circle_radius_nb(P):
     """:func:`~pipeline.fitting.geometry.fit_circle`'s radius: plane by SVD (collinear points: inf), the algebraic fit
     in it, Gauss-Newton on the geometric distances (:func:`circle_gauss_newton_nb`)."""
@@ -211,7 +211,7 @@ def circle_radius_nb(P):
     return abs(r)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dp_passes_nb(x, y, m_max, min_len):
     """The passes of
     :func:`~pipeline.fitting.segments_reference.piecewise_linear_all_reference`: the SSE of every piece i..j-1 from
@@ -275,7 +275,7 @@ def dp_passes_nb(x, y, m_max, min_len):
 # ~0.4 ms to build (a banded solve and checks from Python) for ~6 evaluations.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def not_a_knot_spline_nb(u, Y, t):
     """SciPy's ``CubicSpline(u, Y, axis=0)`` (not-a-knot ends, u increasing, >= 4 points)
     evaluated at ``t``: the same tridiagonal system for the slopes (solved without pivoting,
@@ -344,7 +344,7 @@ def not_a_knot_spline_nb(u, Y, t):
 # call, twice a frame); the same steps compiled, with the DP and the circle fits above.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _piece_curvature_nb(C, s, phi, i0, i1, margin_m):
     """segments.py's ``curvatures`` for the piece i0..i1-1; NaN where the circle's algebraic
     system is singular (the caller's NumPy path then decides)."""
@@ -365,7 +365,7 @@ def _piece_curvature_nb(C, s, phi, i0, i1, margin_m):
     return 0.0 if not np.isfinite(r) else 1.0 / r
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bounds_nb(args, k, n):
     """The splits of k + 1 pieces from the DP's argmins (segments.py's backtracking)."""
     b = np.empty(k + 2, dtype=np.int64)
@@ -377,7 +377,7 @@ def _bounds_nb(args, k, n):
     return b
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def curvature_segments_nb(C, tol_rad, max_breaks, min_len_m, margin_m, min_delta_per_m):
     """segments.py's :func:`~pipeline.fitting.segments.curvature_segments` after its
     downsampling (C: 8..120 samples): (ok, breaks, curvatures); ok False where a circle fit
@@ -443,7 +443,7 @@ def curvature_segments_nb(C, tol_rad, max_breaks, min_len_m, margin_m, min_delta
 # Step 1 (base_origin) was ~15 NumPy passes over the cloud (~0.5 ms); its two passes compiled.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def axial_lateral_nb(P, o, zb):
     """Per point the insertion coordinate (P - o) . zb and the lateral offset
     P - o - axial zb (march.py's :func:`~pipeline.fitting.march.base_origin`)."""
@@ -461,7 +461,7 @@ def axial_lateral_nb(P, o, zb):
     return axial, lat, lat_d
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def base_lateral_nb(axial, lat, pool, a0):
     """The lateral position of the base from the first millimetre past ``a0``, its weight
     tapered off over the next one; (mean lateral offset, sum of weights)."""

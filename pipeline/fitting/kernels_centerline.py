@@ -16,7 +16,7 @@ from numba import njit
 # --------------------------------------------------------------------------- projection
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def nearest_sample_nb(P, samples):
     """Index of the nearest sample of every point (a KD-tree query), by a search pruned with
     bounds on runs of samples.
@@ -62,7 +62,7 @@ def nearest_sample_nb(P, samples):
     return j_out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _run_bounds(X, B):
     """Centres and radii of the runs X[b B : (b + 1) B]; the radii padded far above sqrt's
     rounding, so that a run skipped by its bound is strictly farther than the best."""
@@ -85,7 +85,7 @@ def _run_bounds(X, B):
     return cen, rad
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def group_upper_median_nb(g, d, n):
     """:func:`~pipeline.fitting.centerline_reference.group_upper_median_reference` by a counting sort into groups and a sort of each group:
     the same values (a rank's value does not depend on how ties are ordered)."""
@@ -108,7 +108,7 @@ def group_upper_median_nb(g, d, n):
     return counts, med
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solve3_nb(G, R):
     """G^-1 R for a 3x3 G and three right-hand sides, by Gaussian elimination with partial
     pivoting (what LAPACK's gesv does; inline: its call cost ~1 us a window)."""
@@ -139,7 +139,7 @@ def _solve3_nb(G, R):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lq_windows_nb(s, P, knots, h):
     """The windows of the local quadratic fit (:mod:`pipeline.fitting.centerline_fit`): per
     knot, the tricube weights (1 - |u|^3)^3 of u = (s - knot) / h at every point's own arc
@@ -212,7 +212,7 @@ def lq_windows_nb(s, P, knots, h):
     return beta, ok
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lq_curve_nb(knots, beta, ok, step, h):
     """Centerline and unit tangents at the knots from the windows' quadratics ``beta``
     (nk, power, axis) where ``ok`` (at least one): near the ends and where a window failed,
@@ -253,7 +253,7 @@ def lq_curve_nb(knots, beta, ok, step, h):
     return C, D
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
     """:func:`~pipeline.fitting.centerline_reference.end_offsets_reference` compiled (the same selection; sums in another order)."""
     C = C.copy()
@@ -284,7 +284,7 @@ def end_offsets_nb(sk, Pk, knots, C, D, s0, s1, h, min_points):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def knot_distances_nb(P, s, knots, C):
     """Distances of the points to the centerline C at their arc length s (interpolated
     between knots) and, per knot (the points with s up to it), their count and upper median
@@ -307,14 +307,14 @@ def knot_distances_nb(P, s, knots, C):
 # projection's arithmetic after the nearest samples ~0.1 ms of temporaries.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bump_nb(u):
     """sin^2(pi u) on [0, 1], 0 outside (:func:`pipeline.fitting.ends._bump`)."""
     x = np.sin(np.pi * min(max(u, 0.0), 1.0))
     return x * x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ramp_end_nb(v_sorted, margin, window, low, span):
     """:func:`pipeline.fitting.ends.ramp_end` compiled (``span`` resolved by the caller): the
     same quantile (NumPy's linear interpolation, its two-sided lerp) and the same weighted
@@ -362,7 +362,7 @@ def ramp_end_nb(v_sorted, margin, window, low, span):
     return t0 if low else -t0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def project_nb(P, samples, s, tangents):
     """:func:`pipeline.fitting.centerline_fit.project` in one pass: the nearest sample
     (:func:`nearest_sample_nb`), then per point the same products in the same order as the
@@ -388,7 +388,7 @@ def project_nb(P, samples, s, tangents):
 # ramp_end per pass: ~3 ms. One compiled pass does the same steps in the same order.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def linspace_nb(lo, hi, num):
     """np.linspace(lo, hi, num) as NumPy computes it: i * ((hi - lo) / (num - 1)) + lo, the
     last value ``hi`` itself."""
@@ -401,7 +401,7 @@ def linspace_nb(lo, hi, num):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def arange_nb(start, stop, step):
     """np.arange(start, stop, step) for floats as NumPy fills it: ceil((stop - start) / step)
     values start + i * delta, delta = (start + step) - start."""
@@ -417,13 +417,13 @@ def arange_nb(start, stop, step):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lq_knots_nb(lo, hi, step):
     """:func:`pipeline.fitting.centerline_fit.lq_knots`: lo to hi about ``step`` apart."""
     return linspace_nb(lo, hi, max(2, int(np.ceil((hi - lo) / step)) + 1))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def order_by_sample_nb(s, j, m):
     """The stable argsort of the arc lengths ``s`` (n,) of points whose nearest samples (of
     ``m``) are ``j``: a counting sort by sample, then an insertion sort, which costs the
@@ -457,7 +457,7 @@ def order_by_sample_nb(s, j, m):
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lq_fit_nb(s, P, idx, lo, hi, step, h):
     """:func:`pipeline.fitting.centerline_fit.local_quadratic` of the points ``idx`` (their
     order by arc length): (knots, C, D, ok); ``ok`` False where no window is solvable (C and
@@ -476,7 +476,7 @@ def lq_fit_nb(s, P, idx, lo, hi, step, h):
     return knots, C, D, True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def samples_along_nb(knots, C, D, step, extend):
     """:func:`pipeline.fitting.centerline_fit.samples_along`: dense samples (X, s, T) of the
     centerline with the local fits' tangents, extended straight past both ends."""
@@ -497,7 +497,7 @@ def samples_along_nb(knots, C, D, step, extend):
     return X, s, T
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def trim_limits_nb(
     s,
     d,
@@ -559,7 +559,7 @@ def trim_limits_nb(
     return lim
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def trim_pass_nb(P, s, j, m, keep, p):
     """One pass of step 3 (:func:`pipeline.fitting.centerline_fit._trim_pass`) on arc lengths
     ``s`` from nearest samples ``j`` (of ``m``), ``p`` its parameters

@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _linspace_nb(lo, hi, num):
     """np.linspace(lo, hi, num) as NumPy computes it: i * ((hi - lo) / (num - 1)) + lo, the
     last value ``hi`` itself."""
@@ -33,12 +33,12 @@ def _linspace_nb(lo, hi, num):
 # statement by statement.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _norm3(x0, x1, x2):
     return np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_miss_nb(coef, c_m, Lm, t):
     """|B(t) + Lm / 2 T(t) / |T(t)| - c_m| (magnet.py's ``_face_on.miss``)."""
     out = np.empty(3)
@@ -52,7 +52,7 @@ def _face_miss_nb(coef, c_m, Lm, t):
     return _norm3(out[0], out[1], out[2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bounded_minimum_nb(coef, c_m, Lm, x1, x2, xatol):
     """SciPy's ``minimize_scalar(method="bounded")`` (Brent's golden section and parabolic
     steps, maxiter 500) of :func:`_face_miss_nb` on [x1, x2]: its x."""
@@ -126,7 +126,7 @@ def bounded_minimum_nb(coef, c_m, Lm, x1, x2, xatol):
     return xf
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def face_on_nb(coef, c_m, Lm, h):
     """magnet.py's :func:`~pipeline.fitting.magnet._face_on`: (t*, B(t*)), the best of 200
     candidates refined between its neighbours."""
@@ -156,7 +156,7 @@ def face_on_nb(coef, c_m, Lm, h):
     return t_face, B
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def magnet_start_nb(f, d, knots, counts, rb, rm, Lm):
     """magnet.py's :func:`~pipeline.fitting.magnet._magnet_start` (NaN for its None), from
     the points' fractional knot index ``f`` (np.interp(s, knots, arange(nk)))."""
@@ -203,7 +203,7 @@ def magnet_start_nb(f, d, knots, counts, rb, rm, Lm):
     return k_in + (thr - p_in) / (p_out - p_in) * (k_out - k_in)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _weighted_mean_nb(w, P):
     sw = 0.0
     c = np.zeros(3)
@@ -214,7 +214,7 @@ def _weighted_mean_nb(w, P):
     return c / sw, sw
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def polyfit2_nb(x, Y, w):
     """np.polyfit(x, Y, 2, w=w) for the three columns of Y: the same scaled, weighted
     Vandermonde system and the same LAPACK least squares (gelsd): coef (power, axis)."""
@@ -261,7 +261,7 @@ def knot_interval_nb(xp, x, guess):
     return j
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def knot_distances_counts_nb(P, s, knots, C):
     """:func:`knot_distances_nb` without the medians (the magnet needs only the counts), and
     the points' fractional knot index np.interp(s, knots, arange) (the magnet's start)."""
@@ -304,7 +304,7 @@ def knot_distances_counts_nb(P, s, knots, C):
     return d, counts, f
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def magnet_centre_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
     """magnet.py's :func:`~pipeline.fitting.magnet.magnet_by_centroid` up to the magnet's
     pose: (ok, s_ref, coef, c_m, v, t_face); ok False where it returns None."""
@@ -356,7 +356,7 @@ def magnet_centre_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
     return True, s_ref, coef, c_m, v, t_face
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def resample_nb(C, step):
     """magnet.py's :func:`~pipeline.fitting.magnet.resample`: the polyline at equal arc
     length, about ``step`` apart (both ends kept)."""
@@ -377,7 +377,7 @@ def resample_nb(C, step):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def magnet_by_centroid_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
     """magnet.py's :func:`~pipeline.fitting.magnet.magnet_by_centroid`: (ok, centerline)."""
     ok, s_ref, coef, c_m, v, t_face = magnet_centre_nb(

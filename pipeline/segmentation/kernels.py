@@ -40,7 +40,7 @@ def _count_box_above(diff: np.ndarray, t: int) -> tuple[int, tuple[int, int, int
     return int(n), (int(x), int(y), int(w), int(h))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count_box_words(words, t):
     """Count and box (x, y, w, h) of the bytes above t (0 <= t <= 127) of an image viewed as
     (H, W / 8) uint64. The eight bytes of a word are compared at once: x > t exactly where x
@@ -84,7 +84,7 @@ def _count_box_words(words, t):
     return cnt, x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label_areas(labels, n):
     """Pixels per label (0..n-1) of a label image: the CC_STAT_AREA column of OpenCV's stats.
 
@@ -153,7 +153,7 @@ def _block_means4(words, step, out, acc):
             out[i, j] = np.float32((t & lo16) + (t >> s16)) * inv
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_means(img, f, step):
     """Sum each block row's f rows into a row of column sums (uint32), then the columns in
     groups of f: two passes over the bytes that are read, none over the others."""
