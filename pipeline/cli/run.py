@@ -202,7 +202,7 @@ def run_cmd(
         None,
         "--threads",
         min=0,
-        help="frames through the vision chain at once (default [run] threads; 0 = the cores); "
+        help="frames through the vision chain at once (default \\[run] threads; 0 = the cores); "
         "the results are the same with any number",
     ),
 ) -> None:
