@@ -23,6 +23,7 @@ only in the masks' bounding boxes.
 from __future__ import annotations
 
 import sys
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -30,7 +31,12 @@ import cv2
 import numpy as np
 
 from pipeline.config import QualityConfig
-from pipeline.refine_kernels import mask_box_nb, reproject_nb, unexplained_nb
+from pipeline.refine_kernels import (
+    mask_box_nb,
+    polyline_points_nb,
+    reproject_nb,
+    unexplained_nb,
+)
 from pipeline.types import Catheter, LinkFit
 
 _STEP_M = 2.5e-4  # centerline samples for the re-projection, about 3.5 px at BigMag's scale
@@ -148,45 +154,68 @@ def _reprojection(C, catheter: Catheter, camera, mask: np.ndarray, margin_px: fl
         C, camera.T_cam_world, camera.K, camera.dist, m8, float(catheter.magnet_length_m)
     )
     on_fraction = n_on / len(C) if len(C) else float("nan")
-    ok = np.all(np.isfinite(uv), axis=1)
+    # the mask's bounding box, kept for the tracking box (pipeline/vision.py reads it again)
+    bx, by, bw, bh = mask_box(mask, keep=True)
+    if bw == 0 or bh == 0:
+        return float(on_fraction) if len(C) else 0.0, 1.0
     # the body and the magnet drawn each with its own image radius (at its nearest sample):
     # one radius for all would let the magnet's width explain a shadow beside the body;
     # the magnet from sample k on, each part including the joint sample k - 1 .. k
     f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
-    parts = []
+    tube = np.zeros((bh, bw), np.uint8)
     for lo, hi, radius_m, z_min in ((0, k + 1, catheter.body_radius_m, z_body), (max(k - 1, 0), len(C), catheter.magnet_radius_m, z_mag)):  # fmt: skip
-        if np.isfinite(z_min):
-            sel = np.zeros(len(C), bool)
-            sel[lo:hi] = True
-            parts.append((sel & ok, float(f * radius_m / max(float(z_min), 1e-9))))
-    # the mask's bounding box
-    bx, by, bw, bh = mask_box(mask)
-    if bw == 0 or bh == 0:
-        return float(on_fraction) if len(C) else 0.0, 1.0
-    x0, x1, y0, y1 = bx, bx + bw, by, by + bh
-    tube = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    for sel, r_px in parts:
-        pts = uv[sel] - np.array([x0, y0])
+        if not np.isfinite(z_min):
+            continue
+        r_px = float(f * radius_m / max(float(z_min), 1e-9))
+        # the part's finite samples in the box's frame, 4 fractional bits (compiled: why,
+        # ~8 small NumPy calls a part and camera)
+        pts = polyline_points_nb(uv, lo, hi, float(bx), float(by))
         if len(pts) < 2:
             continue
         thickness = max(1, int(np.ceil(2.0 * (r_px + margin_px))))
-        # 4 fractional bits: the polyline is drawn at 1/16 px
-        cv2.polylines(
-            tube, [np.rint(pts * 16).astype(np.int32)], False, 1, thickness, cv2.LINE_8, shift=4
-        )
-    n_mask, n_off = unexplained_nb(m8, tube, x0, y0)
+        # the polyline is drawn at 1/16 px
+        cv2.polylines(tube, [pts], False, 1, thickness, cv2.LINE_8, shift=4)
+    n_mask, n_off = unexplained_nb(m8, tube, bx, by)
     unexplained = float(n_off / max(n_mask, 1))
     return float(on_fraction), unexplained
 
 
-def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+# the boxes kept by mask_box(keep=True): id -> (weak reference to the array, box)
+_BOXES: dict[int, tuple[weakref.ref, tuple[int, int, int, int]]] = {}
+_BOXES_KEPT = 8
+
+
+def mask_box(
+    mask: np.ndarray, *, keep: bool = False, reuse: bool = False
+) -> tuple[int, int, int, int]:
     """``cv2.boundingRect`` (x, y, w, h) px of a mask's True (nonzero) pixels; (0, 0, 0, 0)
     when it has none. Rows of whole 8-byte words are read eight pixels at a time
-    (pipeline/refine_kernels.py, ~8x faster on a 1936 px wide mask); other masks by OpenCV."""
+    (pipeline/refine_kernels.py, ~8x faster on a 1936 px wide mask); other masks by OpenCV.
+
+    ``keep``: the box read is kept for this array (the last few arrays); ``reuse``: a box
+    kept for this very array is given (once) instead of reading it again. Why: the chain
+    reads a frame's masks twice, the quality's re-projection (``keep``) and then the tracking
+    box of the next frame (``reuse``, pipeline/vision.py), ~0.12 ms a mask, and nothing
+    changes them in between; a kept box is taken once, so a later call reads afresh."""
+    if reuse:
+        hit = _BOXES.pop(id(mask), None)
+        if hit is not None and hit[0]() is mask:
+            return hit[1]
     m = np.ascontiguousarray(mask)
     if m.ndim == 2 and m.itemsize == 1 and m.shape[1] % 8 == 0 and sys.byteorder == "little":
-        return tuple(int(v) for v in mask_box_nb(m.view(np.uint8).view(np.uint64)))
-    return tuple(int(v) for v in cv2.boundingRect(m.view(np.uint8)))
+        box = tuple(int(v) for v in mask_box_nb(m.view(np.uint8).view(np.uint64)))
+    else:
+        box = tuple(int(v) for v in cv2.boundingRect(m.view(np.uint8)))
+    if keep:
+        try:
+            ref = weakref.ref(mask)
+        except TypeError:  # not weakly referable: not kept
+            return box
+        _BOXES.pop(id(mask), None)
+        while len(_BOXES) >= _BOXES_KEPT:
+            _BOXES.pop(next(iter(_BOXES)))
+        _BOXES[id(mask)] = (ref, box)
+    return box
 
 
 def _centerline(fit: LinkFit) -> np.ndarray:

@@ -315,3 +315,23 @@ def reproject_nb(C, T_cam, K, dist, m8, magnet_length):
             if i >= max(k - 1, 0):
                 z_mag = min(z_mag, z)
     return uv, on, k, z_body, z_mag
+
+
+@njit(cache=True, nogil=True)
+def polyline_points_nb(uv, lo, hi, x0, y0):
+    """The finite pixels of ``uv[lo:hi]`` (n, 2) moved to a box's corner (x0, y0) and scaled
+    by 16, rounded (half to even), as int32 (m, 1, 2): a part of the centerline for
+    ``cv2.polylines(..., shift=4)`` (pipeline/quality.py), its arithmetic as NumPy's
+    ``np.rint((uv[sel] - [x0, y0]) * 16).astype(np.int32)``."""
+    m = 0
+    for i in range(lo, hi):
+        if np.isfinite(uv[i, 0]) and np.isfinite(uv[i, 1]):
+            m += 1
+    out = np.empty((m, 1, 2), np.int32)
+    q = 0
+    for i in range(lo, hi):
+        if np.isfinite(uv[i, 0]) and np.isfinite(uv[i, 1]):
+            out[q, 0, 0] = np.int32(np.rint((uv[i, 0] - x0) * 16))
+            out[q, 0, 1] = np.int32(np.rint((uv[i, 1] - y0) * 16))
+            q += 1
+    return out

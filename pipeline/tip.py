@@ -52,6 +52,7 @@ fit, 0.0055 mm (max 0.015) refined; magnet axis 0.07 deg median (last link: 3.3 
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -67,7 +68,7 @@ from pipeline.refine_kernels import (
     rim_image_nb,
     rim_world_nb,
 )
-from pipeline.tip_kernels import tip_gauss_newton_nb
+from pipeline.tip_kernels import cracks_words_nb, tip_gauss_newton_nb
 from pipeline.types import Catheter, LinkFit
 from pipeline.uncertainty import (
     calibration_covariance,
@@ -189,6 +190,25 @@ _NEIGHBOURS = np.array([[-1, 0, 1]])
 def _cracks(mask: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
     """Boundary crack midpoints (N, 2) (x, y pixel coordinates) inside the ROI [x0, x1) x [y0, y1):
     those between horizontal neighbours (row by row), then those between vertical ones."""
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 2))
+    full = mask if isinstance(mask, np.ndarray) else np.asarray(mask)
+    if (
+        full.dtype == np.bool_
+        and full.ndim == 2
+        and full.shape[1] % 8 == 0
+        and full.flags.c_contiguous
+        and sys.byteorder == "little"
+        and 0 <= x0
+        and 0 <= y0
+        and x1 <= full.shape[1]
+        and y1 <= full.shape[0]
+    ):
+        # the whole mask's rows as words of eight pixels, and one pixel on (views, no copy;
+        # why: see pipeline/tip_kernels.py cracks_words_nb)
+        h, w = full.shape
+        m64_next = np.ndarray((h, w // 8 - 1), np.uint64, buffer=full, offset=1, strides=(w, 8))
+        return cracks_words_nb(full.view(np.uint64), m64_next, int(x0), int(y0), int(x1), int(y1))
     m = np.asarray(mask[y0:y1, x0:x1], dtype=bool)
     if m.size == 0:
         return np.zeros((0, 2))

@@ -193,3 +193,64 @@ def tip_gauss_newton_nb(
             g, at_gate = g + 1, 0
     bad = (-1, 0, 0.0)
     return 0, x, it, converged, cnt, d_buf, Jn_buf, nrm_buf, along_buf, Pk_buf, bad
+
+
+@njit(cache=True, nogil=True)
+def cracks_words_nb(m64, m64_next, x0, y0, x1, y1):
+    """pipeline/tip.py ``_cracks`` of a 0/1 mask (H, W) given as its rows' bytes read eight
+    at a time: ``m64`` (H, W / 8) uint64 (little-endian: byte b of word k is pixel 8 k + b)
+    and ``m64_next`` (H, W / 8 - 1) the same rows one pixel on (byte b of word k is pixel
+    8 k + b + 1); ROI [x0, x1) x [y0, y1) (non-empty, inside the mask). The crack midpoints
+    between horizontal neighbours row by row, then those between vertical ones: the same
+    points in the same order as the byte loop (``_cracks_nb``).
+
+    Why: the byte loop compared every pixel pair of the ROI four times (~1.8 ns a pixel, 0.35
+    ms a frame for the tip's and the body's ROIs of two cameras). The XOR of a word and its
+    right-hand (or lower) neighbour's is zero where no crack is, which is almost everywhere
+    in a thin tube's box: one pass keeps the few nonzero words, a second reads their bytes
+    (~4.5x less)."""
+    n_w = m64.shape[1]
+    k_lo, k_hi = x0 // 8, (x1 - 1) // 8 + 1
+    k_next = min(k_hi, n_w - 1)  # words with a one-pixel-on twin (not a row's last)
+    cap = 2 * (y1 - y0) * (k_hi - k_lo)
+    pos = np.empty(cap, np.int64)
+    tw = np.empty(cap, np.uint64)
+    q = 0
+    for y in range(y0, y1):  # horizontal neighbours
+        for k in range(k_lo, k_next):
+            t = m64[y, k] ^ m64_next[y, k]
+            if t != np.uint64(0):
+                pos[q], tw[q] = y * n_w + k, t
+                q += 1
+        if k_next < k_hi:  # the row's last word: its last pixel has no right neighbour
+            w = m64[y, n_w - 1]
+            t = w ^ (w >> np.uint64(8))
+            if t != np.uint64(0):
+                pos[q], tw[q] = y * n_w + n_w - 1, t
+                q += 1
+    q_h = q
+    for y in range(y0, y1 - 1):  # vertical neighbours
+        for k in range(k_lo, k_hi):
+            t = m64[y, k] ^ m64[y + 1, k]
+            if t != np.uint64(0):
+                pos[q], tw[q] = y * n_w + k, t
+                q += 1
+    out = np.empty((8 * q, 2))
+    i = 0
+    x0f, y0f = float(x0), float(y0)
+    for j in range(q):
+        t = tw[j]
+        y, k = pos[j] // n_w, pos[j] % n_w
+        horizontal = j < q_h
+        # a horizontal crack needs both pixels x, x + 1 in the ROI
+        hi = x1 - 1 if horizontal else x1
+        dx, dy = (0.5, 0.0) if horizontal else (0.0, 0.5)
+        for b in range(8):
+            if (t >> np.uint64(8 * b)) & np.uint64(0xFF) != np.uint64(0):
+                x = 8 * k + b
+                if x >= x0 and x < hi:
+                    # the byte loop's arithmetic: (local x + 0.5) + x0, (local y + 0) + y0
+                    out[i, 0] = (x - x0) + dx + x0f
+                    out[i, 1] = (y - y0) + dy + y0f
+                    i += 1
+    return out[:i]

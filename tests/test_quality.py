@@ -158,3 +158,21 @@ def test_mask_box_equals_opencv():
             m[y0 : max(y1, y0 + 1), x0 : max(x1, x0 + 1)] = True
             m[rng.integers(0, H), rng.integers(0, W)] |= rng.random() < 0.5
             assert mask_box(m) == tuple(cv2.boundingRect(m.view(np.uint8))), (shape, y0, x0)
+
+
+def test_mask_box_kept_for_its_array_and_taken_once():
+    """A box kept (``keep``) is given back to the same array (``reuse``) once, without
+    reading it: the mask changed in between shows the kept box, and the next reuse reads
+    the changed mask. Another array of the same contents is read afresh."""
+    from pipeline.quality import mask_box
+
+    m = np.zeros((64, 80), bool)
+    m[10:20, 30:41] = True
+    assert mask_box(m, keep=True) == (30, 10, 11, 10)
+    other = m.copy()
+    other[0, 0] = True
+    assert mask_box(other, reuse=True) == (0, 0, 41, 20)  # not m's box
+    m[50, 70] = True  # changed after keep: the kept box is what reuse is for
+    assert mask_box(m, reuse=True) == (30, 10, 11, 10)
+    assert mask_box(m, reuse=True) == (30, 10, 41, 41)  # taken once: read again
+    assert mask_box(m) == (30, 10, 41, 41)

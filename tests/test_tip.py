@@ -155,6 +155,34 @@ def test_compiled_cracks_match_the_numpy_reference():
     assert _cracks(full, 0, 0, 30, 30).shape == (0, 2)
 
 
+def test_word_cracks_match_the_byte_loop():
+    """The cracks read eight pixels at a time (masks whose rows are whole 8-byte words) are
+    the byte loop's, point for point and in order: random blobs of every density, ROIs at
+    the mask's edges and inside one word, one-word-wide masks, a view into a larger array,
+    and the byte loop's own path for other widths."""
+    from pipeline.tip import _cracks, _cracks_nb
+
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        h, w = int(rng.integers(1, 30)), 8 * int(rng.integers(1, 7))
+        mask = rng.random((h, w)) < rng.random()
+        x0, x1 = np.sort(rng.integers(0, w + 1, 2))
+        y0, y1 = np.sort(rng.integers(0, h + 1, 2))
+        if trial % 5 == 0:  # the ROI at the mask's right and bottom edges
+            x1, y1 = w, h
+        ref = _cracks_nb(mask[y0:y1, x0:x1], float(x0), float(y0)) if x1 > x0 and y1 > y0 else None
+        got = _cracks(mask, int(x0), int(y0), int(x1), int(y1))
+        if ref is None:
+            assert got.shape == (0, 2)
+        else:
+            np.testing.assert_array_equal(got, ref)
+    big = rng.random((40, 64)) < 0.3
+    view = big[5:35, 8:56]  # rows of 48 px in a 64 px wide array: not contiguous
+    np.testing.assert_array_equal(_cracks(view, 3, 2, 40, 28), _cracks(view.copy(), 3, 2, 40, 28))
+    odd = rng.random((20, 37)) < 0.4
+    np.testing.assert_array_equal(_cracks(odd, 1, 2, 37, 20), _cracks_nb(odd[2:20, 1:37], 1.0, 2.0))
+
+
 def test_compiled_edge_distance_matches_the_numpy_reference():
     """Signed distances to a convex polygon: the compiled version against the NumPy one."""
     import cv2
