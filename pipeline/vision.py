@@ -469,7 +469,8 @@ class _Track:
 
 def _grown_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | None:
     """The mask's bounding box grown by ``margin_px``, clipped to the image; None if empty."""
-    x, y, w, h = mask_box(mask)  # cv2.boundingRect's box, read 8 pixels at a time
+    # cv2.boundingRect's box, read 8 pixels at a time; the one quality read of this mask
+    x, y, w, h = mask_box(mask, reuse=True)
     if w == 0 or h == 0:
         return None
     H, W = mask.shape
