@@ -26,13 +26,32 @@ PLOTS = ("tip_error", "axis_error", "trajectory", "timings")  # the PNGs this mo
 DPI = 100
 
 
-def _figure(w_in: float, h_in: float):
+def _figure(
+    w_in: float,
+    h_in: float,
+    *,
+    left: float = 0.8,
+    right: float = 0.25,
+    bottom: float = 0.55,
+    top: float = 0.45,
+    hspace: float = 0.2,
+    wspace: float = 0.2,
+):
+    """A figure of ``w_in`` x ``h_in`` inches whose axes leave the given margins (inches:
+    room for tick labels, titles, a legend beside or below).
+
+    Why fixed margins: matplotlib's constrained layout measured every tick label of every
+    axis in extra draw passes, half the report's time (1.4 -> 0.8 s CPU for a 150-frame run's
+    four plots); the margins here fit the labels these plots have.
+    """
     # Figure + Agg canvas, not pyplot: no global backend switch or figure registry in the
     # caller's process (the run loop, a notebook, a Dask worker).
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(w_in, h_in), layout="constrained")
+    fig = Figure(figsize=(w_in, h_in))
+    fig.subplots_adjust(left=left / w_in, right=1 - right / w_in, bottom=bottom / h_in,
+                        top=1 - top / h_in, hspace=hspace, wspace=wspace)  # fmt: skip
     FigureCanvasAgg(fig)
     return fig
 
@@ -176,7 +195,7 @@ def _smoothing_note(run: RunData, smoothed: bool) -> str:
 
 
 def _plot_tip_error(run: RunData, colors, path: Path) -> None:
-    fig = _figure(9.0, 4.4)
+    fig = _figure(9.0, 4.4, right=1.75, top=0.65)  # the legend beside; two title lines
     ax = fig.add_subplot()
     smoothed = _series_over_time(ax, run, colors, lambda s: s.err_mm, log=True, label=True)
     _mark_dropped(ax, _dropped_t_s(run), label=True)
@@ -191,7 +210,7 @@ def _plot_tip_error(run: RunData, colors, path: Path) -> None:
 
 
 def _plot_axis_error(run: RunData, colors, path: Path) -> None:
-    fig = _figure(9.0, 7.2)
+    fig = _figure(9.0, 7.2, right=1.75, top=0.65, hspace=0.12)
     axes = fig.subplots(3, 1, sharex=True)
     t_drop = _dropped_t_s(run)
     smoothed = False
@@ -210,7 +229,7 @@ def _plot_axis_error(run: RunData, colors, path: Path) -> None:
 
 
 def _plot_trajectory(run: RunData, colors, path: Path) -> None:
-    fig = _figure(13.0, 4.8)
+    fig = _figure(13.0, 4.8, left=0.7, right=0.2, bottom=1.1, top=0.75, wspace=0.3)
     axes = fig.subplots(1, 3)
     planes = ((0, 1), (0, 2), (1, 2))
     order = _draw_order(run)
@@ -233,8 +252,8 @@ def _plot_trajectory(run: RunData, colors, path: Path) -> None:
     rank = {n: i for i, n in enumerate(["truth", *run.series])}
     pairs = sorted(zip(labels, handles, strict=True), key=lambda p: rank.get(p[0], len(rank)))
     if pairs:
-        fig.legend([h for _, h in pairs], [lab for lab, _ in pairs], loc="outside lower center",
-                   ncol=min(len(pairs), 8), fontsize="small")  # fmt: skip
+        fig.legend([h for _, h in pairs], [lab for lab, _ in pairs], loc="lower center",
+                   bbox_to_anchor=(0.5, 0.01), ncol=min(len(pairs), 8), fontsize="small")  # fmt: skip
     what = "per estimator vs truth" if run.has_truth else "per estimator (no truth)"
     fig.suptitle(f"{run.summary['recording']}: tip trajectory in the world frame, {what}")
     _save(fig, path)
@@ -244,7 +263,7 @@ def _plot_timings(run: RunData, path: Path) -> None:
     from pipeline.report import implied_rate_hz, stage_rows
 
     rows = stage_rows(run.summary)
-    fig = _figure(8.0, 0.6 + 0.5 * len(rows) + 0.8)
+    fig = _figure(8.0, 0.6 + 0.5 * len(rows) + 0.8, left=1.2, right=0.3, top=0.4)
     ax = fig.add_subplot()
     y = np.arange(len(rows))
     med = np.array([r["median_ms"] for r in rows])
