@@ -168,6 +168,21 @@ def test_replay_at_a_fixed_rate_renumbers_and_stamps_host_time():
         ReplaySource(SAMPLE, speed=0)
 
 
+def test_replay_bounce_plays_every_second_pass_backwards():
+    """A bounced loop is one continuous motion: forwards, then backwards, then forwards."""
+    src = ReplaySource(SAMPLE, speed=50.0, loop=3, preload=True, bounce=True)
+    n = len(src.preloaded)
+    frames = list(src.read(threading.Event()))
+    order = [int(f.extra["source_frame"]) for f in frames]
+    first = [int(f.index) for f in src.preloaded]
+    assert order == first + first[::-1] + first
+    np.testing.assert_array_equal(frames[2 * n - 1].images["top"], src.preloaded[0].images["top"])
+    t = np.array([f.t_ns for f in frames], dtype=np.int64)
+    assert [f.index for f in frames] == list(range(3 * n)) and np.all(np.diff(t) > 0)
+    with pytest.raises(ValueError, match="bounce needs preload"):
+        ReplaySource(SAMPLE, bounce=True)
+
+
 def test_aravis_camera_through_a_live_session_and_its_recording(fake_gige_camera, tmp_path):
     """The fake camera through the whole session: pairing on the device clock, the chain (which
     drops the ramp: it is no catheter against an empty background), the tip stream, and the
