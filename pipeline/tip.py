@@ -43,7 +43,9 @@ this module fits the magnet directly to them:
 * ``cov_world_m2``: the tip's covariance (3 x 3, m^2) from the last Gauss-Newton system, its
   points weighted as above (so ``n`` correlated points count as ``n / tau`` independent ones,
   :mod:`pipeline.uncertainty`), plus the rig's calibration uncertainty where the rig file gives
-  it (``Camera.sigma_*``), propagated through the fit.
+  it (``Camera.sigma_*``), propagated through the fit, plus two errors of the outline that its
+  noise does not describe, measured in the frame: the residuals' systematic (smooth) misfit
+  and each view's common outline offset (issue 13, item 5; :func:`_covariance`).
 
 The starting pose is the link fit's tip and last link direction. Measured (helix scenario,
 40 frames spread over its 1640, segmented masks): tip error RMS 0.73 mm (max 2.36) for the link
@@ -74,6 +76,8 @@ from pipeline.uncertainty import (
     calibration_covariance,
     correlation_time,
     local_scatter,
+    misfit_information,
+    offset_covariance,
     pixel_calibration_jacobian,
 )
 
@@ -422,7 +426,7 @@ def refine_tip(
         )
     counts = {n: int(last[n].size) for n in names}
     wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
-    cov5 = _covariance(lin, wts, names, cameras, t, length, fit_dilation)
+    cov5 = _covariance(lin, wts, names, cameras, t, length, fit_dilation, residuals=last)
     # views that disagree beyond what the outline's noise explains (a calibration error): the
     # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
     # its axis and length too, which can move the tip by several times what the error does to
@@ -657,7 +661,9 @@ def _point_variance(r_ordered: np.ndarray) -> float:
     return max(var, 1e-4) * correlation_time(r_ordered)
 
 
-def _covariance(lin, wts, names, cameras, tip_world, length, dilation=False) -> np.ndarray:
+def _covariance(
+    lin, wts, names, cameras, tip_world, length, dilation=False, residuals=None
+) -> np.ndarray:
     """Covariance (5, 5) of the pose [t (m), tilts] from the last Gauss-Newton system.
 
     Each camera's points are weighted by the inverse of their variance times their correlation
@@ -666,7 +672,11 @@ def _covariance(lin, wts, names, cameras, tip_world, length, dilation=False) -> 
     calibration uncertainty, where the rig file gives it, adds ``S_c Sigma_c S_c^T``: a
     calibration error moves camera c's image of the magnet (rigidly, over its few mm) by
     ``G_c dp`` px, each residual by ``-n_i . G_c dp``, and the pose by ``H^-1 J_c^T W_c N_c G_c
-    dp``."""
+    dp``. With the final ``residuals`` (per camera, px) it adds what the outline's noise does
+    not describe (pipeline/uncertainty.py): the systematic misfit, the residuals' smooth part
+    beyond the noise over the noise window (``_NOISE_WINDOW``), by the sandwich
+    ``H^-1 (sum_c w_c^2 sigma_s,c^2 J_c^T K J_c) H^-1``; and each view's common outline offset
+    (a threshold off a blurred edge's middle), unless the fit already has it (``dilation``)."""
     H = np.zeros((5, 5))
     rows = {}
     for n in names:
@@ -677,6 +687,19 @@ def _covariance(lin, wts, names, cameras, tip_world, length, dilation=False) -> 
     D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
     Hinv = D[:, None] * np.linalg.inv(D[:, None] * H * D[None, :]) * D[None, :]
     cov = Hinv.copy()
+    if residuals is not None:
+        M = np.zeros((5, 5))
+        for n in names:
+            order = lin[n][2]
+            M += wts[n] ** 2 * misfit_information(
+                rows[n][order], residuals[n][order], _NOISE_WINDOW
+            )
+        cov += Hinv @ M @ Hinv
+        if not dilation:
+            cov += offset_covariance(
+                [rows[n] for n in names], [wts[n] for n in names],
+                [residuals[n] for n in names], Hinv, D,
+            )  # fmt: skip
     for n in names:
         Sigma = calibration_covariance(cameras[n])
         if Sigma is None:

@@ -12,6 +12,20 @@
   below ``rho_min``, the "initial positive sequence").
 * :func:`local_scatter`: the outline's noise in this frame, as the residuals' scatter about their
   own running mean along the outline (the smooth part is misfit, not noise).
+* :func:`misfit_information` and :func:`offset_covariance`: the two errors of an outline that
+  its noise does not describe (issue 13, item 5), both measured in the frame. A *systematic
+  misfit*: the residuals' smooth part (their running mean along the outline), less what the
+  noise alone puts into a running mean, is an error correlated over the window (a shadow
+  pulling a stretch of the edge, a background snapshot's frozen noise); as a stationary error
+  of triangular autocorrelation over the window it enters the pose by the sandwich
+  ``H^-1 (sum_c w_c^2 J_c^T Gamma_c J_c) H^-1`` (the covariance of a least-squares fit whose
+  errors are correlated, e.g. Newey & West 1987). A *common offset* of each view's outline (a
+  threshold that meets a widened, blurred or low-contrast edge off its middle moves every
+  edge point of the view alike, outward or inward: motion blur, a snapshot background's
+  higher threshold): its least-squares estimate beside the pose, and, as the variance of the
+  unknown offset, its square less its own estimation variance (the positive part: unbiased
+  for the offset's square, zero for a clean outline), propagated by the fit's sensitivity to
+  it. Neither changes the fit; they add to its covariance.
 * :func:`calibration_covariance` and :func:`pixel_calibration_jacobian`: the rig file's
   optional 1-sigma calibration uncertainties of a camera (``Camera.sigma_*``) as a covariance of
   the ten parameters ``[dfx, dfy, dcx, dcy (px), w (3, rad), dt (3, m)]`` (camera frame:
@@ -159,6 +173,95 @@ def _local_scatter_nb(r, window):
     return np.sqrt(s / n * window / (window - 1))
 
 
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of ``values`` (N,) over ``window`` samples centred on each (shorter at the ends),
+    as :func:`local_scatter` takes it."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    n = v.size
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    h = int(window) // 2
+    i = np.arange(n)
+    lo, hi = np.maximum(i - h, 0), np.minimum(i + h + 1, n)
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+def systematic_misfit_variance(residuals: np.ndarray, window: int) -> float:
+    """Variance (px^2) of the smooth, systematic part of residuals (N,) ordered along the
+    outline: the power of their running mean over ``window`` less the part the noise puts
+    there (``sigma_n^2 tau_n / window``, the variance of a mean of ``window`` correlated
+    samples, with ``sigma_n`` and ``tau_n`` of the scatter about the running mean); >= 0."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    if r.size < window + 2:
+        return 0.0
+    smooth = running_mean(r, window)
+    scatter = r - smooth
+    noise2 = float(np.mean(scatter**2)) * window / (window - 1)
+    return max(float(np.mean(smooth**2)) - noise2 * correlation_time(scatter) / window, 0.0)
+
+
+def triangle_kernel_gram(J: np.ndarray, window: int) -> np.ndarray:
+    """``J^T K J`` (p, p) for rows J (N, p) ordered along the outline and the triangular
+    autocorrelation ``K_ij = max(0, 1 - |i - j| / window)`` (that of a running mean over
+    ``window`` samples): ``K = B B^T / window`` with B the window's box over every placement,
+    so ``J^T K J = sum_k s_k s_k^T / window``, s_k the rows' sum over placement k."""
+    J = np.asarray(J, dtype=np.float64)
+    n, w = J.shape[0], int(window)
+    c = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(J, axis=0)])
+    k = np.arange(n + w - 1)
+    s = c[np.minimum(k + 1, n)] - c[np.maximum(k + 1 - w, 0)]
+    return s.T @ s / w
+
+
+def misfit_information(J_ordered: np.ndarray, residuals_ordered: np.ndarray, window: int):
+    """The middle of the sandwich for one view's systematic misfit: ``sigma_s^2 J^T K J``
+    (p, p, px^2 times the rows' units squared; weights not applied), with ``sigma_s^2`` from
+    :func:`systematic_misfit_variance` and K from :func:`triangle_kernel_gram`, rows J (N, p)
+    and residuals (N,) in the same order along the outline."""
+    s2 = systematic_misfit_variance(residuals_ordered, window)
+    if s2 <= 0.0:
+        return np.zeros((J_ordered.shape[1], J_ordered.shape[1]))
+    return s2 * triangle_kernel_gram(J_ordered, window)
+
+
+def offset_covariance(
+    J_by_view: Sequence[np.ndarray],
+    weights: Sequence[float],
+    residuals_by_view: Sequence[np.ndarray],
+    H_inv: np.ndarray,
+    scale: np.ndarray,
+    prior_px: float = 1.0,
+) -> np.ndarray:
+    """Covariance (p, p) that each view's unknown common outline offset (px) adds to a
+    weighted least-squares pose with rows J_c (N_c, p) (``d residual / d pose``), weights
+    w_c (1 / px^2), final residuals r_c (N_c,) px and covariance ``H_inv`` (p, p).
+
+    The offsets are estimated beside the pose on the final linear system (a weak
+    ``prior_px`` keeps a view whose offset the pose can mimic, e.g. seen end-on, at none);
+    each offset's variance is its estimate squared less the estimate's own variance (>= 0);
+    the pose moves by ``S_c = -H^-1 w_c J_c^T 1`` per pixel of view c's offset. ``scale``
+    (p,): the columns' scale in the joint solve (for its conditioning)."""
+    k = len(J_by_view)
+    p = H_inv.shape[0]
+    rows, rhs, S = [], [], np.zeros((p, k))
+    for c, (J, w, r) in enumerate(zip(J_by_view, weights, residuals_by_view, strict=True)):
+        E = np.zeros((J.shape[0], k))
+        E[:, c] = 1.0
+        sw = np.sqrt(w)
+        rows.append(np.hstack([sw * J * scale, sw * E]))
+        rhs.append(sw * np.asarray(r, dtype=np.float64))
+        S[:, c] = -H_inv @ (w * J.sum(axis=0))
+    A, b = np.vstack(rows), np.concatenate(rhs)
+    M = A.T @ A
+    M[p:, p:] += np.eye(k) / prior_px**2
+    try:
+        Minv = np.linalg.inv(M)
+    except np.linalg.LinAlgError:
+        return np.zeros((p, p))
+    a = (Minv @ (A.T @ b))[p:]
+    var = np.maximum(a * a - np.diag(Minv)[p:], 0.0)
+    return (S * var) @ S.T
+
+
 def calibration_covariance(camera: Camera) -> np.ndarray | None:
     """The 10 x 10 covariance of ``[dfx, dfy, dcx, dcy, w, dt]`` from the camera's calibration
     sigmas (diagonal; an unknown sigma counts as zero), or None if the rig gave none."""
@@ -206,6 +309,11 @@ __all__ = [
     "correlation_time",
     "coverage",
     "local_scatter",
+    "misfit_information",
     "nees",
+    "offset_covariance",
     "pixel_calibration_jacobian",
+    "running_mean",
+    "systematic_misfit_variance",
+    "triangle_kernel_gram",
 ]
