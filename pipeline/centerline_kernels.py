@@ -334,6 +334,27 @@ def end_face_nb(cr, Pk, inward, T_cam, K, dist, center_world, r, h):
 
 
 @njit(cache=True, nogil=True)
+def _top_eigenvalue_sym3(a):
+    """The largest eigenvalue of a symmetric 3 x 3 matrix (its upper triangle), in closed
+    form (the trigonometric solution of the characteristic cubic); 0 for the zero matrix."""
+    a00, a11, a22 = a[0, 0], a[1, 1], a[2, 2]
+    a01, a02, a12 = a[0, 1], a[0, 2], a[1, 2]
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    if p1 == 0.0:  # diagonal
+        return max(a00, max(a11, a22))
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
+    det = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    )
+    r = min(max(det / (2.0 * p * p * p), -1.0), 1.0)
+    return q + 2.0 * p * np.cos(np.arccos(r) / 3.0)
+
+
+@njit(cache=True, nogil=True)
 def centerline_system_nb(P, T, A, b, i_chord, has_magnet, m_prox, u_m, ratio4, bandwidth):
     """The rest of a centerline iteration's normal equations (pipeline/centerline.py
     ``refine_centerline``), from the cameras' blocks ``A`` (n, 3, 3) and right-hand side ``b``
@@ -344,12 +365,22 @@ def centerline_system_nb(P, T, A, b, i_chord, has_magnet, m_prox, u_m, ratio4, b
     form, b, wt). Why compiled: ~40 small NumPy calls an iteration."""
     n = P.shape[0]
     top = np.empty(n)
+    which = np.empty(n, np.int64)
     n_pos = 0
     for i in range(n):
-        ev = np.linalg.eigvalsh(A[i].copy())
-        if ev[2] > 0:
-            top[n_pos] = ev[2]
+        ev = _top_eigenvalue_sym3(A[i])
+        if ev > 0:
+            top[n_pos], which[n_pos] = ev, i
             n_pos += 1
+    if n_pos > 0:
+        # why: LAPACK's eigvalsh for every block was a third of this kernel (~1 us each, a
+        # hundred blocks, three iterations). The closed form (within ~2e-15 of it) orders the
+        # blocks; the median and its two neighbours on each side get LAPACK's value, so the
+        # median is LAPACK's as before (the others are ranks away from it)
+        order = np.argsort(top[:n_pos])
+        for q in range(max((n_pos - 1) // 2 - 2, 0), min(n_pos // 2 + 3, n_pos)):
+            j = order[q]
+            top[j] = np.linalg.eigvalsh(A[which[j]].copy())[2]
     wt = np.median(top[:n_pos]) if n_pos > 0 else 1.0
     # hold the tangential component (the band does not observe it), weakly
     c = 1e-3 * wt
