@@ -362,15 +362,19 @@ def test_low_contrast_tube_at_cnr_2_is_recovered():
         old = segment(images, bgs, SegmentationConfig(threshold_mode="fixed"), priors=priors)
         for cam in r.cameras:
             t = truth[cam].astype(bool)
-            # A translucent tube's contrast follows its chord, sqrt(1 - t^2) across it: the
-            # half-contrast edge is at t = 0.87, so even a noise-free mask has IoU ~0.87 with
-            # the outline; the noise (CNR 2 per pixel) roughens that edge by ~1 px.
-            assert iou(sil.masks[cam], t) >= 0.75, (i, cam)
+            # A translucent tube's contrast follows its chord, sqrt(1 - t^2) across it: its
+            # half-contrast edge is at t = 0.87 (IoU ~0.83 with the outline, before); the edge
+            # at the blurred chord's rim level (segmentation/translucent.py) lies on the
+            # outline, roughened by the noise (CNR 2 per pixel) by ~0.6 px RMS
+            assert iou(sil.masks[cam], t) >= 0.95, (i, cam)
+            assert sil.quality[f"{cam}_translucent"] == 1.0
+            # the area within 1.5 % of the outline's (~0.2 px along all of its ~1700 px)
+            assert sil.masks[cam].sum() == pytest.approx(t.sum(), rel=0.015), (i, cam)
             # nothing more than 2 px outside the outline but the noise's bumps on the edge
             # (the outline is ~1400 px long: 2 % of the area is ~0.35 px along all of it)
             near = cv2.dilate(t.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
             assert (sil.masks[cam] & ~near).sum() < 0.02 * t.sum(), (i, cam)
-            assert 0.7 <= sil.quality[f"{cam}_length_fraction"] <= 1.1
+            assert 0.85 <= sil.quality[f"{cam}_length_fraction"] <= 1.1
             assert sil.quality[f"{cam}_base_found"] == 1.0
             assert 1.5 <= sil.quality[f"{cam}_cnr"] <= 4.0
             assert iou(old.masks[cam], t) < 0.3  # the fixed 25 DN sees nothing of it

@@ -237,8 +237,9 @@ def segment_one(
         raw = threshold_near(ds, weak, near, ymap, xmap)
     else:
         ds = d
+    shape = float("nan")
     if translucent:  # the edge of the chord (translucent.py)
-        chord_cut(raw, ds, prior.tube_width_px, s_edge, cfg.translucent_edge_fraction)
+        shape = chord_cut(raw, ds, prior.tube_width_px, s_edge, cfg.translucent_edge_fraction)
     elif cfg.half_max_px > 0:
         shadow = None
         if R > cfg.half_max_px and prior is not None:
@@ -299,6 +300,7 @@ def segment_one(
             "offset_dn": float(st.offset_dn),
             "edge_sigma_px": float(s_edge),
             "translucent": 1.0 if translucent else 0.0,
+            "profile_shape": shape,
         }
     )
     q["cnr"] = q.pop("_mean_contrast_dn", float("nan")) / sigma
@@ -441,6 +443,7 @@ def _empty_quality(sigma: float, st: FrameStats | None) -> dict[str, float]:
         "offset_dn": nan if st is None else float(st.offset_dn),
         "edge_sigma_px": 0.0,
         "translucent": 0.0,
+        "profile_shape": nan,
     }
 
 

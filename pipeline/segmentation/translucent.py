@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 OPTICS_SIGMA_PX = 0.9  # a typical lens' blur (the renderer's default): small beside the smoothing
+OPAQUE_SHAPE = 0.72  # profile_shape above this: a flat (opaque) profile, not a chord
 
 
 def signed_diff(g_img, g_bg, box, gain: float, offset_dn: float, applied: bool, polarity: float):
@@ -44,33 +45,44 @@ def signed_diff(g_img, g_bg, box, gain: float, offset_dn: float, applied: bool, 
     return i - b if polarity >= 0 else b - i
 
 
+def _blur(prof: np.ndarray, sigma_px: float, dx: float) -> np.ndarray:
+    half = max(4.0 * sigma_px, dx)
+    kx = np.arange(-half, half + dx / 2, dx)
+    k = np.exp(-0.5 * (kx / max(sigma_px, 1e-3)) ** 2)
+    return np.convolve(prof, k / k.sum(), mode="same")
+
+
 @functools.lru_cache(maxsize=32)
-def _level_table(sigma_px: float, window_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """(radii px, level) of :func:`chord_edge_level` on a grid of radii (1-400 px)."""
+def _level_table(kind: str, sigma_px: float, sigma_peak_px: float, window_px: int):
+    """(radii px, level) of :func:`edge_level` on a grid of radii (1-400 px)."""
     radii = np.concatenate([np.arange(1.0, 64.0, 1.0), np.geomspace(64.0, 400.0, 24)])
     dx = 0.05
     levels = np.empty_like(radii)
-    half = max(4.0 * sigma_px, 1.0)
-    kx = np.arange(-half, half + dx / 2, dx)
-    k = np.exp(-0.5 * (kx / max(sigma_px, 1e-3)) ** 2)
-    k /= k.sum()
+    pad = 4.0 * max(sigma_px, sigma_peak_px) + 1.0
     for i, r in enumerate(radii):
-        x = np.arange(-half - dx, r + half + dx, dx)  # from the axis outward (the profile's
-        prof = np.sqrt(np.clip(1.0 - (x / r) ** 2, 0.0, 1.0))  # half, mirrored by symmetry)
-        full = np.concatenate([prof[::-1], prof])
-        xs = np.concatenate([-x[::-1], x])
-        conv = np.convolve(full, k, mode="same")
-        at_rim = np.interp(r, xs, conv)
+        x = np.arange(-r - pad, r + pad, dx)
+        if kind == "chord":
+            prof = np.sqrt(np.clip(1.0 - (x / r) ** 2, 0.0, 1.0))
+        else:
+            prof = (np.abs(x) < r).astype(np.float64)
+        at_rim = np.interp(r, x, _blur(prof, sigma_px, dx))
         inner = max(r - window_px, 0.0)  # the window's largest value: at its inner end
-        levels[i] = at_rim / max(np.interp(inner, xs, conv), 1e-6)
+        levels[i] = at_rim / max(np.interp(inner, x, _blur(prof, sigma_peak_px, dx)), 1e-6)
     return radii, levels
 
 
-def chord_edge_level(radius_px: np.ndarray, sigma_px: float, window_px: int) -> np.ndarray:
-    """The share of its largest value within ``window_px`` (inward) at which a chord profile
-    ``sqrt(1 - (x / r)^2)`` of radius ``radius_px``, blurred by a Gaussian of ``sigma_px``,
-    crosses its rim (x = r). ~0.2 for a 14 px radius at 2.2 px blur, ~0.13 at 44 px."""
-    radii, levels = _level_table(round(float(sigma_px), 2), int(window_px))
+def edge_level(
+    radius_px: np.ndarray, sigma_px: float, window_px: int, kind: str = "chord", sigma_peak_px=None
+) -> np.ndarray:
+    """The share of its largest value within ``window_px`` (inward) at which a profile of
+    radius ``radius_px``, a chord ``sqrt(1 - (x / r)^2)`` (``kind`` "chord") or a step
+    ("step"), blurred by a Gaussian of ``sigma_px``, crosses its rim (x = r); the largest value
+    is that of the profile blurred by ``sigma_peak_px`` (default ``sigma_px``). A chord's: ~0.2
+    for a 14 px radius at 2.2 px blur, ~0.13 at 44 px; a step's: ~0.5."""
+    sp = sigma_px if sigma_peak_px is None else sigma_peak_px
+    radii, levels = _level_table(
+        kind, round(float(sigma_px), 2), round(float(sp), 2), int(window_px)
+    )
     return np.interp(radius_px, radii, levels).astype(np.float32)
 
 
@@ -78,21 +90,57 @@ def chord_cut(raw: np.ndarray, ds: np.ndarray, tube_width_px: float, s_edge: flo
     """Clear in place the pixels of ``raw`` (uint8 0/255, the smoothed difference ``ds`` above
     its noise threshold) outside the translucent tube's edge (module docstring): below the
     modelled share of the largest ``ds`` within a tube width. ``first``: the share of a first
-    cut that gives the silhouette's local radius."""
+    cut that gives the silhouette's local radius. Returns the profile's shape
+    (:func:`profile_shape`; above ``OPAQUE_SHAPE`` an opaque body's step, cut at half its
+    local peak instead), NaN when there was nothing to measure."""
     rx, ry, rw, rh = cv2.boundingRect(raw)
     if not rw:
-        return
+        return float("nan")
     hp = max(math.ceil(tube_width_px), 1)  # the peak's window: a body's width (px)
     hr = max(math.ceil(1.6 * tube_width_px), 1)  # the radius' window: a magnet's radius
     ya, yb = max(ry - hr, 0), min(ry + rh + hr, raw.shape[0])
     xa, xb = max(rx - hr, 0), min(rx + rw + hr, raw.shape[1])
     dsc, rawc = ds[ya:yb, xa:xb], raw[ya:yb, xa:xb]
-    peak = cv2.dilate(dsc, np.ones((2 * hp + 1, 2 * hp + 1), np.uint8))
+    # the local peak from a difference smoothed further (a quarter of the tube's width): the
+    # largest of ~a thousand pixels of noise would lift a peak of ``ds`` itself by ~3 sigma
+    # (~15 % at CNR 2); the table models that smoothing of the profile
+    s_peak = 0.25 * tube_width_px
+    k = 2 * math.ceil(3 * s_peak) + 1
+    smooth = cv2.GaussianBlur(dsc, (k, k), s_peak, borderType=cv2.BORDER_REPLICATE)
+    peak = cv2.dilate(smooth, np.ones((2 * hp + 1, 2 * hp + 1), np.uint8))
+    s_total = math.hypot(OPTICS_SIGMA_PX, s_edge)
+    s_total_peak = math.hypot(s_total, s_peak)
     provisional = cv2.bitwise_and(rawc, cv2.compare(dsc, peak * np.float32(first), cv2.CMP_GE))
     dist = cv2.distanceTransform(provisional, cv2.DIST_L2, 3)
     radius = cv2.dilate(dist, np.ones((2 * hr + 1, 2 * hr + 1), np.uint8))
     # the inscribed radius of a pixel-sampled disc is ~half a pixel short of its radius
-    sigma_total = math.hypot(OPTICS_SIGMA_PX, s_edge)
-    level = chord_edge_level(radius + np.float32(0.5), sigma_total, hp)
+    radius += np.float32(0.5)
+    shape = profile_shape(dsc, dist, radius, tube_width_px)
+    # a flat profile: an opaque body's step (crossing half its height at its edge)
+    kind = "step" if shape > OPAQUE_SHAPE else "chord"
+    level = edge_level(radius, s_total, hp, kind, s_total_peak)
     keep = cv2.compare(dsc, peak * level, cv2.CMP_GE)
     raw[ya:yb, xa:xb] = cv2.bitwise_and(rawc, keep)
+    return shape
+
+
+def profile_shape(
+    ds: np.ndarray, dist: np.ndarray, radius: np.ndarray, tube_width_px: float
+) -> float:
+    """The body's cross-section, told chord from step: its mean difference between 60 and
+    90 % of the way from its axis to its rim (t = 1 - dist / radius) over its mean within 30 %
+    of the axis. A chord sqrt(1 - t^2) gives ~0.65, an opaque body's flat top ~0.9 (its
+    blurred step falls only in the last pixel or two). Means of thousands of pixels: at CNR 2
+    per pixel the ratio is measured to ~0.01, and a backdrop's blotches (an opaque body's
+    contrast follows them) average out of both."""
+    inside = dist > 0
+    t = np.zeros_like(dist)
+    np.divide(dist, radius, out=t, where=inside)
+    t = 1.0 - t
+    body = inside & (radius >= 0.3 * tube_width_px) & (radius <= 0.7 * tube_width_px)
+    rim = body & (t >= 0.6) & (t <= 0.9)
+    core = body & (t <= 0.3)
+    if np.count_nonzero(rim) < 50 or np.count_nonzero(core) < 50:
+        return float("nan")  # too small to tell: the chord (the mode's premise)
+    c = float(np.mean(ds[core]))
+    return float(np.mean(ds[rim])) / c if c > 0 else float("nan")
