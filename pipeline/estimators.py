@@ -359,15 +359,37 @@ def _identified_models(rec, vision, fits, config: Config, want_cubic: bool):
     if p.compliance_file:
         linear = ComplianceModel.load(p.compliance_file)
         cubic = linear if linear.model == "cubic" else None
+    elif not want_cubic:
+        linear, cubic = identify_from_vision(rec, vision, fits, config, cubic=False), None
     else:
-        linear = identify_from_vision(rec, vision, fits, config, cubic=False)
-        cubic = identify_from_vision(rec, vision, fits, config, cubic=True) if want_cubic else None
+        linear, cubic = _identify_both(rec, vision, fits, config)
     n = linear.n_links
     model = Prbm.from_catheter(cat, n, placement="start", compliance=linear)
     cubic_model = None
     if cubic is not None:
         cubic_model = Prbm.from_catheter(cat, n, placement="start", compliance=cubic)
     return linear, model, cubic, cubic_model
+
+
+def _identify_both(rec, vision, fits, config: Config):
+    """(linear, cubic) :class:`ComplianceModel`: the two identifications side by side, the
+    cubic one on a second thread.
+
+    Why: they are independent and most of their time is the PRBM's compiled sequence
+    solver (``nogil``), so the second core halves pass 2's longest step. Each is the same
+    computation as alone (its own chain, no shared state, seeded bootstrap), so the models are
+    bit-identical; the linear one's error comes first, as when they ran one after the other.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="cathtrack-identify")
+    try:
+        cubic = pool.submit(identify_from_vision, rec, vision, fits, config, cubic=True)
+        linear = identify_from_vision(rec, vision, fits, config, cubic=False)
+        return linear, cubic.result()
+    finally:
+        # an interrupt or the linear fit's error does not wait for the cubic fit to end
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def build_estimators(

@@ -117,7 +117,7 @@ class _Loads(NamedTuple):
     Mtip: np.ndarray  # (3,) constant moment at the tip, N m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _evaluate(th, chain, loads, r, A, want_A, out_jp):
     """Residual ``r`` (2n,), its Jacobian ``A`` (2n, 2n) if ``want_A``, the joints ``out_jp``
     (n+1, 3) at ``th`` (2n,); returns the potential energy U (module docstring)."""
@@ -232,7 +232,7 @@ def _evaluate(th, chain, loads, r, A, want_A, out_jp):
     return U
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tip_rotation(th, R0):
     """World orientation of the last link (the same recursion as :func:`_evaluate`)."""
     R = R0.copy()
@@ -253,7 +253,7 @@ def _tip_rotation(th, R0):
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cholesky_solve(A, b, shift, x):
     """Solve (A + shift I) x = b by Cholesky; False when the matrix is not positive definite."""
     m = A.shape[0]
@@ -283,7 +283,7 @@ def _cholesky_solve(A, b, shift, x):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _newton(th0, chain, loads, rtol, max_iter, out_jp):
     """Newton's method on the residual from ``th0``: ``(theta, iterations, converged, stable)``."""
     K1 = chain.K1
@@ -361,7 +361,7 @@ def _newton(th0, chain, loads, rtol, max_iter, out_jp):
     return th, it, converged, stable
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sequence(th0, chain, loads, Bs, Fgrads, rtol, max_iter, out_theta, out_tip, out_ok):
     """Frames in order, each Newton solve warm-started from the previous frame's solution;
     frame f has the field ``Bs[f]`` and gradient force ``Fgrads[f]``, the rest of ``loads``."""
