@@ -30,6 +30,7 @@ from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
 from pipeline.quality import Assessment, assess, mask_box
 from pipeline.segmentation import BackgroundModel, segment, segment_one, tube_prior
+from pipeline.segmentation.core import SIGMA_FLOOR_DN
 from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
@@ -344,10 +345,12 @@ class VisionChain:
 
         A cheap screen first: f x f block means of the stripe against the background's, with
         this frame's gain and offset (the ROI segmentation measured them on the whole image),
-        at half the lowest seed threshold the segmentation can use (its block noise is at
-        least the pixel noise / f), so that it never misses what segmentation would seed.
-        Only a block above it runs the segmentation itself on that part of the stripe (the
-        thresholds are the full frame's, pipeline/segmentation: ``roi``)."""
+        at the lowest seed threshold the segmentation can have used (:meth:`_screen_threshold`),
+        so that it never misses what segmentation would seed. Only a block above it runs the
+        segmentation itself on that part of the stripe (the thresholds are the full frame's,
+        pipeline/segmentation: ``roi``). What it keeps there may still be dropped by the full
+        frame's choice of components (a speck beside the body): then the full chain runs for
+        nothing, as it did every N-th frame before."""
         n = self.config.tracking.full_every
         seg = self.config.segmentation
         k = tr.since_full % n
@@ -400,15 +403,19 @@ class VisionChain:
         return cached[1]
 
     def _screen_threshold(self, quality: Mapping[str, float], cam: str, f: int) -> float:
-        """Half the lowest block-mean seed threshold of the segmentation (DN)."""
+        """The lowest block-mean seed threshold the segmentation can have used on this frame,
+        less 5 % (DN): its block noise is at least the pixel noise / f (white noise; more
+        when correlated), and its floors are the same (pipeline/segmentation/core.py). Not
+        lower: at half of it, the ~10^4 blocks of a stripe held a 2.5-sigma block of noise
+        on every frame at 9 DN, and its segmentation cost ~6 ms a frame for nothing."""
         seg = self.config.segmentation
         if seg.threshold_mode != "noise":
-            return 0.5 * seg.threshold  # fixed, and otsu's is never below it
+            return 0.95 * seg.threshold  # fixed, and otsu's is never below it
         sigma = quality.get(f"{cam}_noise_dn", float("nan"))
         if not np.isfinite(sigma):
-            return 0.5 * seg.min_strong_dn
-        sigma = min(sigma, seg.max_noise_dn)
-        return 0.5 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
+            return 0.95 * seg.min_strong_dn
+        sigma = min(max(sigma, SIGMA_FLOOR_DN), seg.max_noise_dn)
+        return 0.95 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
 
     def _remember(self, out: VisionOutput, sil, ref, *, full: bool) -> None:
         """Keep a good frame's shape and boxes for the next frame's warm start."""
