@@ -51,8 +51,11 @@ from pipeline.centerline_kernels import (
     centerline_system_nb,
     distance_to_polyline_nb,
     end_face_nb,
+    hull_box_nb,
     midlines_nb,
     off_box_nb,
+    outline_roi_nb,
+    rim_pixels_f32_nb,
     unit_tangents_nb,
 )
 from pipeline.tip import _cracks, _rim_world
@@ -105,31 +108,36 @@ def _outline(
     """The mask's crack points (N, 2) px within ``reach_px`` of the samples' image box, less
     those on or within 2 px of the magnet's image (``magnet_rim_world``: its cap rims,
     pipeline/tip.py), whose outline is not the body's band. Taken once per refinement."""
-    uv = cam.project(P)
-    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    # the ROI, the magnet's rim pixels and its hull's box compiled (why: ~20 small NumPy
+    # calls a camera; pipeline/centerline_kernels.py, NumPy's arithmetic)
     H, W = mask.shape[:2]
-    if uv.shape[0] == 0:
+    n_fin, x0, y0, x1, y1 = outline_roi_nb(
+        np.ascontiguousarray(P, dtype=np.float64), cam.T_cam_world, cam.K, cam.dist,
+        float(reach_px), H, W,
+    )  # fmt: skip
+    if n_fin == 0:
         return np.zeros((0, 2))
-    lo = np.floor(uv.min(axis=0) - reach_px).astype(int)
-    hi = np.ceil(uv.max(axis=0) + reach_px).astype(int)
-    cr = _cracks(
-        mask, max(int(lo[0]), 0), max(int(lo[1]), 0), min(int(hi[0]), W), min(int(hi[1]), H)
-    )
+    cr = _cracks(mask, x0, y0, x1, y1)
     if magnet_rim_world is None or cr.shape[0] == 0:
         return cr
-    rim = cam.project(magnet_rim_world)
-    if not np.all(np.isfinite(rim)):
+    rim, finite = rim_pixels_f32_nb(
+        np.ascontiguousarray(magnet_rim_world, dtype=np.float64), cam.T_cam_world, cam.K,
+        cam.dist,
+    )  # fmt: skip
+    if not finite:
         return cr
-    hull = cv2.convexHull(rim.astype(np.float32)).reshape(-1, 2)
-    margin = 3
-    b0 = np.floor(hull.min(axis=0)).astype(int) - margin
-    b1 = np.ceil(hull.max(axis=0)).astype(int) + margin + 1
-    # the hull rasterised (1/16 px vertices) and grown by 2 px, looked up at the cracks
-    box = np.zeros((b1[1] - b0[1], b1[0] - b0[0]), dtype=np.uint8)
-    cv2.fillConvexPoly(box, np.round((hull - b0) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
-    box = cv2.dilate(box, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    hull = cv2.convexHull(rim).reshape(-1, 2)
+    # the hull rasterised (1/16 px vertices) in its box (3 px margin) and grown by 2 px,
+    # looked up at the cracks
+    b0x, b0y, bw, bh, verts = hull_box_nb(hull, 3)
+    box = np.zeros((bh, bw), dtype=np.uint8)
+    cv2.fillConvexPoly(box, verts, 1, cv2.LINE_8, 4)
+    box = cv2.dilate(box, _DISC_5)
     # the cracks whose pixel is not on it, in their order (compiled)
-    return off_box_nb(cr, box, float(b0[0]), float(b0[1]))
+    return off_box_nb(cr, box, float(b0x), float(b0y))
+
+
+_DISC_5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 
 
 def _midlines(
@@ -235,6 +243,7 @@ def refine_centerline(
         shape[name] = mask.shape
     n = P.shape[0]
     r = float(catheter.body_radius_m)
+    centres = {name: cameras[name].center_world for name in names}  # once (each inverts a pose)
     stats: dict[str, tuple[float, float, float]] = {}
     it = 0
     ends = [(0, 1.0)] + ([(n - 1, -1.0)] if Lm <= 0 else [])
@@ -246,7 +255,7 @@ def refine_centerline(
             # solve that follows places them across the body from their neighbours
             moved_any = False
             for k, sgn in ends:
-                moved = _end_moved(cameras, outline, P, k, sgn, r, step_m)
+                moved = _end_moved(cameras, outline, P, k, sgn, r, step_m, centres)
                 if moved is not None:
                     P[k], moved_any = moved, True
             if moved_any:  # even spacing again, or the smoothing would pull the ends back
@@ -361,7 +370,7 @@ def _distance_to_polyline(X: np.ndarray, C: np.ndarray) -> np.ndarray:
     )
 
 
-def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:
+def _end_moved(cameras, outline, P, k, sgn, r, step_m, centres=None) -> np.ndarray | None:
     """The body's end sample ``k`` (``sgn`` +1 at the base, -1 at the distal end) moved along
     the body to its end face's outline in the cameras (None where no camera shows an end
     face, e.g. a body that continues into a sheath).
@@ -370,11 +379,14 @@ def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:
     band's half-width) across and b = w |t . ray| along the image tangent, and only its outer
     half is outline. The crack points within 0.6 w of the axis lie on that half-ellipse at
     0.8 b to b beyond the disc's centre (0.93 b on average), which is subtracted.
+    ``centres``: the cameras' centres (world m) by name, if already at hand.
     """
+    if centres is None:
+        centres = {name: cameras[name].center_world for name in outline}
     m = min(P.shape[0] - 1, max(1, round(2e-3 / step_m)))
     inward = (P[m] - P[0]) if sgn > 0 else (P[-1 - m] - P[-1])
     inward = inward / np.linalg.norm(inward)
-    est, wts = [], []
+    num, den = 0.0, 0.0
     for name, cr in outline.items():
         cam = cameras[name]
         if cr.shape[0] == 0:
@@ -382,23 +394,18 @@ def _end_moved(cameras, outline, P, k, sgn, r, step_m) -> np.ndarray | None:
         # the end face's outline points near the axis, within ~1.5 mm of the start's end,
         # measured along the body's image outward (compiled: pipeline/centerline_kernels.py)
         e, wt = end_face_nb(
-            cr,
-            np.ascontiguousarray(P[k]),
-            inward,
-            cam.T_cam_world,
-            cam.K,
-            cam.dist,
-            cam.center_world,
-            float(r),
-            1e-6,
-        )
+            cr, P[k].copy(), inward, cam.T_cam_world, cam.K, cam.dist,
+            centres[name], float(r), 1e-6,
+        )  # fmt: skip
         if wt > 0:
-            est.append(e)
-            wts.append(wt)
-    if not est:
+            # the cameras' weighted mean, summed in np.average's order (why not np.average:
+            # ~10 us for two numbers)
+            num += e * wt
+            den += wt
+    if den == 0.0:
         return None
     # positive: the end lies beyond the sample, outward (against ``inward``)
-    return P[k] - float(np.average(est, weights=wts)) * inward
+    return P[k] - float(num / den) * inward
 
 
 def _band_sums_numpy(cr, uv, tau, half_px, ok, gate, slab, reach):

@@ -483,3 +483,62 @@ def arc_nb(C):
         dx, dy, dz = C[i, 0] - C[i - 1, 0], C[i, 1] - C[i - 1, 1], C[i, 2] - C[i - 1, 2]
         s[i] = s[i - 1] + np.sqrt(dx * dx + dy * dy + dz * dz)
     return s
+
+
+@njit(cache=True, nogil=True)
+def outline_roi_nb(P, T_cam, K, dist, reach, H, W):
+    """pipeline/centerline.py ``_outline``'s ROI: the samples P (n, 3) projected, the box of
+    their finite pixels grown by ``reach`` px (floor / ceil) and clipped to the W x H image:
+    (finite samples, x0, y0, x1, y1)."""
+    uv = _project_nb(P, T_cam, K, dist)
+    n_fin = 0
+    u_lo, v_lo, u_hi, v_hi = np.inf, np.inf, -np.inf, -np.inf
+    for i in range(uv.shape[0]):
+        u, v = uv[i, 0], uv[i, 1]
+        if np.isfinite(u) and np.isfinite(v):
+            n_fin += 1
+            u_lo, v_lo = min(u_lo, u), min(v_lo, v)
+            u_hi, v_hi = max(u_hi, u), max(v_hi, v)
+    if n_fin == 0:
+        return 0, 0, 0, 0, 0
+    x0 = max(int(np.floor(u_lo - reach)), 0)
+    y0 = max(int(np.floor(v_lo - reach)), 0)
+    x1 = min(int(np.ceil(u_hi + reach)), W)
+    y1 = min(int(np.ceil(v_hi + reach)), H)
+    return n_fin, x0, y0, x1, y1
+
+
+@njit(cache=True, nogil=True)
+def rim_pixels_f32_nb(rim_world, T_cam, K, dist):
+    """The magnet's rim samples (m, 3) projected and rounded to float32 (for
+    ``cv2.convexHull``), and whether all are finite (in front of the camera)."""
+    uv = _project_nb(rim_world, T_cam, K, dist)
+    out = np.empty(uv.shape, np.float32)
+    ok = True
+    for i in range(uv.shape[0]):
+        for a in range(2):
+            ok = ok and np.isfinite(uv[i, a])
+            out[i, a] = np.float32(uv[i, a])
+    return out, ok
+
+
+@njit(cache=True, nogil=True)
+def hull_box_nb(hull, margin):
+    """The box corner b0 and size (w, h) px about a float32 polygon (k, 2) with ``margin``
+    px (floor of its minimum - margin, ceil of its maximum + margin + 1) and its vertices in
+    the box's frame at 1/16 px (rounded half to even, int32 (k, 2)): pipeline/centerline.py
+    ``_outline``'s arithmetic of NumPy's, float32 corners to float64 pixels."""
+    lo0, lo1 = hull[0, 0], hull[0, 1]
+    hi0, hi1 = hull[0, 0], hull[0, 1]
+    for i in range(hull.shape[0]):
+        lo0, lo1 = min(lo0, hull[i, 0]), min(lo1, hull[i, 1])
+        hi0, hi1 = max(hi0, hull[i, 0]), max(hi1, hull[i, 1])
+    b00 = int(np.floor(lo0)) - margin
+    b01 = int(np.floor(lo1)) - margin
+    b10 = int(np.ceil(hi0)) + margin + 1
+    b11 = int(np.ceil(hi1)) + margin + 1
+    pts = np.empty((hull.shape[0], 2), np.int32)
+    for i in range(hull.shape[0]):
+        pts[i, 0] = np.int32(np.rint((np.float64(hull[i, 0]) - b00) * 16))
+        pts[i, 1] = np.int32(np.rint((np.float64(hull[i, 1]) - b01) * 16))
+    return b00, b01, b10 - b00, b11 - b01, pts

@@ -70,7 +70,7 @@ from pipeline.refine_kernels import (
     rim_image_nb,
     rim_world_nb,
 )
-from pipeline.tip_kernels import cracks_words_nb, tip_gauss_newton_nb
+from pipeline.tip_kernels import cracks_words_nb, similarity_part_nb, tip_gauss_newton_nb
 from pipeline.types import Catheter, LinkFit
 from pipeline.uncertainty import (
     calibration_covariance,
@@ -343,10 +343,10 @@ def refine_tip(
 
     # the outline points of each camera, from an ROI around the magnet's (widened) image
     pts: dict[str, np.ndarray] = {}
+    roi = _rim_world(tip0 + roi_margin_m * u0, u0, r + roi_margin_m, length + 2 * roi_margin_m)
     for n in names:
         cam, mask = cameras[n], masks[n]
         h, w = mask.shape[:2]
-        roi = _rim_world(tip0 + roi_margin_m * u0, u0, r + roi_margin_m, length + 2 * roi_margin_m)
         uv = cam.project(roi)
         if not np.all(np.isfinite(uv)):
             raise ValueError(f"refine_tip: camera {n!r}: the magnet is behind the camera")
@@ -639,6 +639,15 @@ _NOISE_WINDOW = 25
 
 
 def _similarity_part(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """:func:`_similarity_part_numpy` compiled (pipeline/tip_kernels.py)."""
+    return similarity_part_nb(
+        np.ascontiguousarray(pts, dtype=np.float64),
+        np.ascontiguousarray(nrm, dtype=np.float64),
+        np.ascontiguousarray(r, dtype=np.float64),
+    )
+
+
+def _similarity_part_numpy(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
     """The least-squares part of the residuals r (N,) px that a small shift b and turn a of
     the image about the points' centroid c explain: a point p moves by b + a perp(p - c), its
     residual by n . that. (No scale: it would take a dilation, i.e. the body's outline taken

@@ -254,3 +254,34 @@ def cracks_words_nb(m64, m64_next, x0, y0, x1, y1):
                     out[i, 1] = (y - y0) + dy + y0f
                     i += 1
     return out[:i]
+
+
+@njit(cache=True, nogil=True)
+def similarity_part_nb(pts, nrm, r):
+    """pipeline/tip.py ``_similarity_part`` compiled (the same least squares by LAPACK's
+    gelsd, NumPy's default cut-off of small singular values): the part of the residuals r
+    (N,) px that a small shift and turn of the image about the points' centroid explain,
+    only a shift where the normals do not turn round the outline. Why: ~12 NumPy calls a
+    camera (~70 us) for a 3-parameter fit."""
+    n = nrm.shape[0]
+    g00, g01, g11 = 0.0, 0.0, 0.0
+    for i in range(n):
+        g00 += nrm[i, 0] * nrm[i, 0]
+        g01 += nrm[i, 0] * nrm[i, 1]
+        g11 += nrm[i, 1] * nrm[i, 1]
+    s = max(n, 1)
+    G = np.array([[g00 / s, g01 / s], [g01 / s, g11 / s]])
+    if np.linalg.eigvalsh(G)[0] < 0.1:
+        A = np.ascontiguousarray(nrm)
+    else:
+        cx, cy = 0.0, 0.0
+        for i in range(n):
+            cx += pts[i, 0]
+            cy += pts[i, 1]
+        cx, cy = cx / n, cy / n
+        A = np.empty((n, 3))
+        for i in range(n):
+            A[i, 0], A[i, 1] = nrm[i, 0], nrm[i, 1]
+            A[i, 2] = nrm[i, 1] * (pts[i, 0] - cx) - nrm[i, 0] * (pts[i, 1] - cy)
+    coef = np.linalg.lstsq(A, r, rcond=np.finfo(np.float64).eps * max(A.shape[0], A.shape[1]))[0]
+    return A @ coef
