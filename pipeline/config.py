@@ -145,8 +145,8 @@ class SegmentationConfig(_Section):
         0.2,
         gt=0,
         lt=0.5,
-        description="a translucent tube's edge: this share of the peak difference within a "
-        "tube width (a chord's level at its rim once blurred; a step's would be 0.5)",
+        description="a translucent tube's first cut, at this share of the peak difference "
+        "within a tube width, gives the local radius whose blurred chord sets the edge",
     )
     translucent_edge_sigma_px: float = Field(
         2.0,

@@ -25,6 +25,16 @@ Background difference, with what each image says about itself and what we know b
   the body by more than ``min_contrast_of_main``. A light body's notch (a stretch in front of a
   backdrop as bright as itself) is filled where the tube's closing and a smoothed difference
   say it is body (``tube_close_fraction``).
+* **A translucent tube** (a body whose contrast is under ``translucent_cnr`` times the noise,
+  with a tube prior; :mod:`.translucent`): its contrast is its chord, fading to 0 at the rim,
+  so half of it lies 13 % of the radius inside (2-3 px on the body, 6-8 px on the magnet at
+  CNR 2: a thin silhouette, a short tip). There the difference is signed (its polarity from
+  the coarse foreground) and smoothed by ``translucent_edge_sigma_px``, and the edge is where
+  the blurred chord of the local radius (the silhouette's inscribed radius near the pixel)
+  crosses its modelled share of the local peak (of a tube width, on a difference smoothed by
+  a quarter tube width); a flat measured profile (an opaque body at low contrast) is cut at
+  half instead. Other images never take this path (their masks are those of before, bit for
+  bit).
 * Morphological opening (sensor specks) and closing (gaps along the body); components: the
   body is the largest component that reaches the base (with a prior, :func:`tube_prior`: the
   base pose projected into each camera, the tube's width at that depth), else the largest;

@@ -657,7 +657,9 @@ def segment(
     (the mask is full-size, False outside). ``quality`` holds, per camera ``cam``: ``cam`` (the
     figure in [0, 1]), ``cam_noise_dn``, ``cam_cnr``, ``cam_touches_border`` (0/1),
     ``cam_length_fraction``, ``cam_base_found`` (0/1, NaN without a prior or with the base out
-    of view), ``cam_gain``, ``cam_offset_dn``, ``cam_edge_sigma_px``.
+    of view), ``cam_gain``, ``cam_offset_dn``, ``cam_edge_sigma_px``, ``cam_translucent``
+    (0/1: the translucent tube's edge, segmentation/translucent.py), ``cam_profile_shape``
+    (its measured cross-section: ~0.6 a chord, ~0.8 a step; NaN off that path).
 
     Example::
 

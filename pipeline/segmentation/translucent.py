@@ -9,17 +9,26 @@ magnet), and at CNR 2 a threshold from the noise lies further in still, so the s
 thin and a tip fitted to it short.
 
 What is known: the profile's shape, and the tube's width from the prior. So the edge is placed
-where the blurred chord of the local radius crosses a share of the local peak, that share taken
-from the model (:func:`chord_edge_level`): the level of the chord at its rim after a Gaussian
-blur of ``sigma_px`` (the optics' and the smoothing's), over its largest value within the
-peak's window. The local radius is the silhouette's largest inscribed radius near the pixel (a
-first cut at a fixed share gives it: ``translucent_edge_fraction``). On the simulator's
-low-contrast condition (CNR 2, magnet 3) this puts the edges of body and magnet within ~0.3 px
-of the truth on average (the half-contrast edge: 2-3 px and 6-8 px inside).
+where the blurred chord of the local radius crosses its modelled share of the local peak
+(:func:`edge_level`): the chord's level at its rim after a Gaussian blur of the optics' and the
+smoothing's sigma, over its largest value within the peak's window (a tube width; the peak is
+read on the difference smoothed by a further quarter tube width, which the model includes, so
+that the noise does not lift it). The local radius is the silhouette's largest inscribed radius
+near the pixel, from a first cut at ``translucent_edge_fraction`` of the peak. The profile's
+measured shape (:func:`profile_shape`) tells a chord from an opaque body's flat step; a step is
+cut at half its peak, as elsewhere.
 
 Noise: the difference is signed (the body's polarity from the coarse foreground; the absolute
 difference keeps ~0.8 sigma of noise, a third of the contrast at CNR 2) and smoothed by at
-least ``translucent_edge_sigma_px``.
+least ``translucent_edge_sigma_px`` (2 px; 1 px leaves the edge ragged enough that the tip's
+outline fit is refused in most frames, 1.5 px in a few).
+
+Measured on the simulator's low-contrast condition (validate imaging: CNR 2, magnet 3, 4.6 DN
+of noise; 5 frames x 2 cameras against the truth masks): the silhouette's edge 0.1 px outside
+the outline on average, 0.66 px RMS about that (clean images: 0.18 px), IoU 0.97 (the
+half-contrast edge: 0.83). The vision tip over 40 frames: RMS 0.048 mm, max 0.116 mm (before:
+3.67 / 13.6 mm). Cost: ~7 ms a camera pair more than the half-contrast path (16 ms vs 9.6 ms
+per pair, thread time), on such images only.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ import cv2
 import numpy as np
 
 OPTICS_SIGMA_PX = 0.9  # a typical lens' blur (the renderer's default): small beside the smoothing
+BLOCK = 4  # the peak's and the radius' blocks (px)
 OPAQUE_SHAPE = 0.72  # profile_shape above this: a flat (opaque) profile, not a chord
 
 
@@ -86,41 +96,74 @@ def edge_level(
     return np.interp(radius_px, radii, levels).astype(np.float32)
 
 
+def _blocks(a: np.ndarray, f: int, how: str) -> np.ndarray:
+    """f x f block means ("mean") or maxima ("max") of a float32 image (part blocks at its
+    bottom and right edges padded by replication)."""
+    h, w = a.shape
+    hb, wb = -(-h // f), -(-w // f)
+    if (hb * f, wb * f) != (h, w):
+        a = cv2.copyMakeBorder(a, 0, hb * f - h, 0, wb * f - w, cv2.BORDER_REPLICATE)
+    if how == "mean":
+        return cv2.resize(a, (wb, hb), interpolation=cv2.INTER_AREA)
+    # (OpenCV's max filter anchored at the block's corner, then every f-th pixel: a NumPy
+    # reduction over a reshaped view cost ~4 ms an image)
+    return cv2.dilate(a, np.ones((f, f), np.uint8), anchor=(0, 0))[::f, ::f].copy()
+
+
+def _up(a: np.ndarray, f: int, shape: tuple[int, int]) -> np.ndarray:
+    """Blocks back to pixels (each block's value over its f x f pixels), cropped to shape."""
+    up = cv2.resize(a, (a.shape[1] * f, a.shape[0] * f), interpolation=cv2.INTER_NEAREST)
+    return up[: shape[0], : shape[1]]
+
+
 def chord_cut(raw: np.ndarray, ds: np.ndarray, tube_width_px: float, s_edge: float, first: float):
     """Clear in place the pixels of ``raw`` (uint8 0/255, the smoothed difference ``ds`` above
     its noise threshold) outside the translucent tube's edge (module docstring): below the
     modelled share of the largest ``ds`` within a tube width. ``first``: the share of a first
     cut that gives the silhouette's local radius. Returns the profile's shape
     (:func:`profile_shape`; above ``OPAQUE_SHAPE`` an opaque body's step, cut at half its
-    local peak instead), NaN when there was nothing to measure."""
+    local peak instead), NaN when there was nothing to measure.
+
+    The peak and the radius are smooth at a tube's scale: both are found on 4 x 4 blocks (the
+    largest within a window of whole blocks: 29-35 px for a 29 px window, the model's window
+    its middle). Why: their max filters over a ~60 and ~95 px square at full resolution cost
+    ~8 ms an image."""
     rx, ry, rw, rh = cv2.boundingRect(raw)
     if not rw:
         return float("nan")
-    hp = max(math.ceil(tube_width_px), 1)  # the peak's window: a body's width (px)
-    hr = max(math.ceil(1.6 * tube_width_px), 1)  # the radius' window: a magnet's radius
-    ya, yb = max(ry - hr, 0), min(ry + rh + hr, raw.shape[0])
-    xa, xb = max(rx - hr, 0), min(rx + rw + hr, raw.shape[1])
+    f = BLOCK
+    kp = max(math.ceil(tube_width_px / f), 1)  # the peak's window: a body's width (blocks)
+    kr = max(math.ceil(1.6 * tube_width_px / f), 1)  # the radius' window: a magnet's radius
+    m = (kr + 1) * f
+    ya, yb = max(ry - m, 0), min(ry + rh + m, raw.shape[0])
+    xa, xb = max(rx - m, 0), min(rx + rw + m, raw.shape[1])
     dsc, rawc = ds[ya:yb, xa:xb], raw[ya:yb, xa:xb]
-    # the local peak from a difference smoothed further (a quarter of the tube's width): the
-    # largest of ~a thousand pixels of noise would lift a peak of ``ds`` itself by ~3 sigma
-    # (~15 % at CNR 2); the table models that smoothing of the profile
-    s_peak = 0.25 * tube_width_px
-    k = 2 * math.ceil(3 * s_peak) + 1
-    smooth = cv2.GaussianBlur(dsc, (k, k), s_peak, borderType=cv2.BORDER_REPLICATE)
-    peak = cv2.dilate(smooth, np.ones((2 * hp + 1, 2 * hp + 1), np.uint8))
+    # the local peak from a difference smoothed further (~a quarter of the tube's width: on
+    # the blocks' means, a Gaussian of a quarter of that): the largest of ~a thousand pixels
+    # of noise would lift a peak of ``ds`` itself by ~3 sigma (~15 % at CNR 2); the table
+    # models that smoothing of the profile (the blocks' box adds f^2 / 12 px^2 to its variance)
+    sb = max(0.25 * tube_width_px / f, 0.5)
+    smooth = cv2.GaussianBlur(_blocks(dsc, f, "mean"), (0, 0), sb, borderType=cv2.BORDER_REPLICATE)
+    peak = _up(cv2.dilate(smooth, np.ones((2 * kp + 1, 2 * kp + 1), np.uint8)), f, dsc.shape)
     s_total = math.hypot(OPTICS_SIGMA_PX, s_edge)
-    s_total_peak = math.hypot(s_total, s_peak)
+    s_total_peak = math.sqrt(s_total**2 + (sb * f) ** 2 + f * f / 12.0)
     provisional = cv2.bitwise_and(rawc, cv2.compare(dsc, peak * np.float32(first), cv2.CMP_GE))
     dist = cv2.distanceTransform(provisional, cv2.DIST_L2, 3)
-    radius = cv2.dilate(dist, np.ones((2 * hr + 1, 2 * hr + 1), np.uint8))
+    radius_b = cv2.dilate(_blocks(dist, f, "max"), np.ones((2 * kr + 1, 2 * kr + 1), np.uint8))
     # the inscribed radius of a pixel-sampled disc is ~half a pixel short of its radius
-    radius += np.float32(0.5)
-    shape = profile_shape(dsc, dist, radius, tube_width_px)
+    radius = _up(radius_b, f, dsc.shape)
+    # all that follows only on the pixels still in question (over the whole crop, the
+    # level's interpolation alone cost ~6 ms)
+    ys, xs = np.nonzero(rawc)
+    r_px = radius[ys, xs] + np.float32(0.5)
+    shape = profile_shape(dsc[ys, xs], dist[ys, xs], r_px, tube_width_px)
     # a flat profile: an opaque body's step (crossing half its height at its edge)
     kind = "step" if shape > OPAQUE_SHAPE else "chord"
-    level = edge_level(radius, s_total, hp, kind, s_total_peak)
-    keep = cv2.compare(dsc, peak * level, cv2.CMP_GE)
-    raw[ya:yb, xa:xb] = cv2.bitwise_and(rawc, keep)
+    window = kp * f + (f - 1) / 2.0
+    level = edge_level(r_px, s_total, round(window), kind, s_total_peak)
+    out = dsc[ys, xs] < peak[ys, xs] * level
+    rawc[ys[out], xs[out]] = 0
+    raw[ya:yb, xa:xb] = rawc
     return shape
 
 
@@ -132,7 +175,8 @@ def profile_shape(
     of the axis. A chord sqrt(1 - t^2) gives ~0.65, an opaque body's flat top ~0.9 (its
     blurred step falls only in the last pixel or two). Means of thousands of pixels: at CNR 2
     per pixel the ratio is measured to ~0.01, and a backdrop's blotches (an opaque body's
-    contrast follows them) average out of both."""
+    contrast follows them) average out of both. The arguments are those of the same pixels
+    (any shape): the difference, the distance to the silhouette's edge, the local radius."""
     inside = dist > 0
     t = np.zeros_like(dist)
     np.divide(dist, radius, out=t, where=inside)
