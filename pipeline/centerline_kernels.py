@@ -56,10 +56,14 @@ def band_sums_nb(cr, uv, tau, half_px, ok, gate, slab, reach):
     for c in range(nx * ny):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
+    # the samples in cell order, with their pixels beside them (no indirection in the search)
     items = np.empty(n_ok, np.int64)
+    ux = np.empty(n_ok)
+    uy = np.empty(n_ok)
     for j in range(n_s):  # in increasing j within each cell
         if cell[j] >= 0:
-            items[fill[cell[j]]] = j
+            q = fill[cell[j]]
+            items[q], ux[q], uy[q] = j, uv[j, 0], uv[j, 1]
             fill[cell[j]] += 1
     for k in range(cr.shape[0]):
         x, y = cr[k, 0], cr[k, 1]
@@ -68,15 +72,16 @@ def band_sums_nb(cr, uv, tau, half_px, ok, gate, slab, reach):
         if not (fx > -1.0 and fy > -1.0 and fx < nx + 1.0 and fy < ny + 1.0):
             continue
         gx, gy = int(np.floor(fx)), int(np.floor(fy))
+        c0, c1 = max(gx - 1, 0), min(gx + 2, nx)
         for cy in range(max(gy - 1, 0), min(gy + 2, ny)):
-            for cx in range(max(gx - 1, 0), min(gx + 2, nx)):
-                c = cy * nx + cx
-                for q in range(start[c], start[c + 1]):
-                    j = items[q]
-                    dx, dy = x - uv[j, 0], y - uv[j, 1]
-                    d2 = dx * dx + dy * dy
-                    if d2 < best or (d2 == best and jb >= 0 and j < jb):
-                        best, jb = d2, j
+            # a row's three cells are consecutive in cell order: one run of samples (the
+            # nearest, ties to the lower index, does not depend on the order they are seen)
+            for q in range(start[cy * nx + c0], start[cy * nx + max(c1, c0)]):
+                dx, dy = x - ux[q], y - uy[q]
+                d2 = dx * dx + dy * dy
+                j = items[q]
+                if d2 < best or (d2 == best and jb >= 0 and j < jb):
+                    best, jb = d2, j
         if jb <= 0:  # none within reach, or the base
             continue
         dx, dy = x - uv[jb, 0], y - uv[jb, 1]

@@ -277,11 +277,16 @@ def unexplained_nb(m8, tube, x0, y0):
     h, w = tube.shape
     n_mask, n_off = 0, 0
     for y in range(h):
+        row, t = m8[y0 + y, x0 : x0 + w], tube[y]
+        # why branch-free, row sums: the compiler vectorises them (a branch a pixel did not,
+        # ~1 ns a pixel of a ~700 x 150 px box)
+        a, b = 0, 0
         for x in range(w):
-            if m8[y0 + y, x0 + x] != 0:
-                n_mask += 1
-                if tube[y, x] == 0:
-                    n_off += 1
+            m = np.int64(row[x] != 0)
+            a += m
+            b += m & np.int64(t[x] == 0)
+        n_mask += a
+        n_off += b
     return n_mask, n_off
 
 

@@ -450,3 +450,20 @@ def test_banded_normal_matrix_equals_the_dense_one():
     ab2 = banded_normal_nb(A, Q, False, lam, diag, bw)
     for k in range(bw + 1):
         np.testing.assert_allclose(ab2[bw - k, k:], np.diagonal(M2, k), rtol=0, atol=1e-12)
+
+
+def test_largest_eigenvalue_closed_form_matches_lapack():
+    """The centerline system's scale: the closed-form largest eigenvalue of the samples'
+    3 x 3 blocks (sums of one to three cameras' w a a^T) against LAPACK's, and 0 for none."""
+    from pipeline.centerline_kernels import _top_eigenvalue_sym3
+
+    rng = np.random.default_rng(6)
+    for _ in range(500):
+        A = np.zeros((3, 3))
+        for _ in range(int(rng.integers(1, 4))):
+            v = rng.normal(size=3) * 10 ** rng.uniform(2, 6)
+            A += rng.uniform(0.1, 100.0) * np.outer(v, v)
+        ref = np.linalg.eigvalsh(A)[2]
+        assert abs(_top_eigenvalue_sym3(A) - ref) <= 1e-13 * ref
+    assert _top_eigenvalue_sym3(np.zeros((3, 3))) == 0.0
+    assert _top_eigenvalue_sym3(np.diag([1.0, 5.0, 2.0])) == 5.0

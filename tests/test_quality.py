@@ -176,3 +176,19 @@ def test_mask_box_kept_for_its_array_and_taken_once():
     assert mask_box(m, reuse=True) == (30, 10, 11, 10)
     assert mask_box(m, reuse=True) == (30, 10, 41, 41)  # taken once: read again
     assert mask_box(m) == (30, 10, 41, 41)
+
+
+def test_unexplained_counts_match_numpy():
+    """The compiled counts of the re-projection (mask pixels in the tube's box, those off the
+    tube) equal NumPy's on random masks and tubes, boxes at the mask's corners."""
+    from pipeline.refine_kernels import unexplained_nb
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        H, W = int(rng.integers(5, 60)), int(rng.integers(5, 90))
+        m8 = (rng.random((H, W)) < rng.random()).view(np.uint8)
+        h, w = int(rng.integers(1, H + 1)), int(rng.integers(1, W + 1))
+        y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+        tube = (rng.random((h, w)) < rng.random()).astype(np.uint8)
+        box = m8[y0 : y0 + h, x0 : x0 + w] != 0
+        assert unexplained_nb(m8, tube, x0, y0) == (int(box.sum()), int((box & (tube == 0)).sum()))

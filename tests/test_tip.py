@@ -430,3 +430,19 @@ def test_pseudo_angle_orders_as_atan2():
     sect_at = np.searchsorted(at[:40][o], at)
     np.testing.assert_array_equal(sect_pa[40:], sect_at[40:])
     assert pseudo_angle(0.0, 0.0) == 0.0
+
+
+def test_compiled_similarity_part_matches_numpy():
+    """The views' similarity fit compiled (pipeline/tip_kernels.py) against the NumPy version:
+    points round an outline (shift and turn) and on one straight edge (shift only)."""
+    from pipeline.tip import _similarity_part, _similarity_part_numpy
+
+    rng = np.random.default_rng(5)
+    a = np.linspace(0.0, 2.0 * np.pi, 200, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a)])
+    edge = np.tile([[0.0, 1.0]], (80, 1))
+    for pts, nrm in ((300.0 + 40.0 * ring, ring), (np.column_stack([np.arange(80.0), np.zeros(80)]), edge)):  # fmt: skip
+        r = rng.normal(0.0, 0.3, len(pts)) + nrm @ [0.4, -0.2]
+        np.testing.assert_allclose(
+            _similarity_part(pts, nrm, r), _similarity_part_numpy(pts, nrm, r), rtol=0, atol=1e-12
+        )
