@@ -682,8 +682,8 @@ def _covariance(
     calibration error moves camera c's image of the magnet (rigidly, over its few mm) by
     ``G_c dp`` px, each residual by ``-n_i . G_c dp``, and the pose by ``H^-1 J_c^T W_c N_c G_c
     dp``. With the final ``residuals`` (per camera, px) it adds what the outline's noise does
-    not describe (pipeline/uncertainty.py): the systematic misfit, the residuals' smooth part
-    beyond the noise over the noise window (``_NOISE_WINDOW``), by the sandwich
+    not describe (pipeline/uncertainty.py): the systematic misfit, an error correlated over
+    the noise window (``_NOISE_WINDOW``) measured from the residuals' lag products, by the sandwich
     ``H^-1 (sum_c w_c^2 sigma_s,c^2 J_c^T K J_c) H^-1``; and each view's common outline offset
     (a threshold off a blurred edge's middle), unless the fit already has it (``dilation``)."""
     H = np.zeros((5, 5))
@@ -700,8 +700,10 @@ def _covariance(
         M = np.zeros((5, 5))
         for n in names:
             order = lin[n][2]
+            Jo = rows[n][order]
+            # the view's block of the fit's hat matrix is (w J H^-1) J^T: what it absorbs
             M += wts[n] ** 2 * misfit_information(
-                rows[n][order], residuals[n][order], _NOISE_WINDOW
+                Jo, residuals[n][order], _NOISE_WINDOW, hat_rows=wts[n] * Jo @ Hinv
             )
         cov += Hinv @ M @ Hinv
         if not dilation:

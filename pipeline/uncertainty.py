@@ -14,18 +14,20 @@
   own running mean along the outline (the smooth part is misfit, not noise).
 * :func:`misfit_information` and :func:`offset_covariance`: the two errors of an outline that
   its noise does not describe (issue 13, item 5), both measured in the frame. A *systematic
-  misfit*: the residuals' smooth part (their running mean along the outline), less what the
-  noise alone puts into a running mean, is an error correlated over the window (a shadow
-  pulling a stretch of the edge, a background snapshot's frozen noise); as a stationary error
-  of triangular autocorrelation over the window it enters the pose by the sandwich
-  ``H^-1 (sum_c w_c^2 J_c^T Gamma_c J_c) H^-1`` (the covariance of a least-squares fit whose
-  errors are correlated, e.g. Newey & West 1987). A *common offset* of each view's outline (a
-  threshold that meets a widened, blurred or low-contrast edge off its middle moves every
-  edge point of the view alike, outward or inward: motion blur, a snapshot background's
-  higher threshold): its least-squares estimate beside the pose, and, as the variance of the
-  unknown offset, its square less its own estimation variance (the positive part: unbiased
-  for the offset's square, zero for a clean outline), propagated by the fit's sensitivity to
-  it. Neither changes the fit; they add to its covariance.
+  misfit* (a shadow pulling a stretch of the edge, a background snapshot's frozen noise): an
+  error correlated along the outline over the noise window (triangular autocorrelation), its
+  variance from the residuals' lag products beyond the noise's own correlation, with the part
+  the fitted pose absorbs accounted for (method of moments); it enters the pose by the
+  sandwich ``H^-1 (sum_c w_c^2 J_c^T Gamma_c J_c) H^-1``, the covariance of a least-squares
+  fit whose errors are correlated (as in heteroscedasticity-and-autocorrelation-consistent
+  covariances, Newey & West 1987). A *common offset* of each view's outline (a threshold that
+  meets a blurred, widened or low-contrast edge off its middle moves every edge point of the
+  view alike, outward or inward: motion blur, a snapshot background's higher threshold): its
+  least-squares estimate beside the pose and, as the variance of the unknown offset, its
+  square less its own estimation variance (the positive part: unbiased for the offset's
+  square where it is resolved, about zero for a clean outline), propagated by the fit's
+  sensitivity to it (a nuisance parameter left out of the fit). Neither changes the fit;
+  they add to its covariance.
 * :func:`calibration_covariance` and :func:`pixel_calibration_jacobian`: the rig file's
   optional 1-sigma calibration uncertainties of a camera (``Camera.sigma_*``) as a covariance of
   the ten parameters ``[dfx, dfy, dcx, dcy (px), w (3, rad), dt (3, m)]`` (camera frame:
@@ -144,6 +146,21 @@ def _correlation_time_nb(r, max_lag, rho_min):
     return tau
 
 
+def correlation_length(residuals: np.ndarray, max_lag: int = 30, rho_min: float = 0.05) -> int:
+    """The first lag (>= 1) whose autocorrelation of the residuals is below ``rho_min``: where
+    :func:`correlation_time` stops its sum (``min(max_lag, n // 4) + 1`` if none is)."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    n = r.size
+    c = r - r.mean()
+    var = float(c @ c)
+    if n < 8 or var <= 0:
+        return 1
+    for k in range(1, min(max_lag, n // 4) + 1):
+        if float(c[:-k] @ c[k:]) / var < rho_min:
+            return k
+    return min(max_lag, n // 4) + 1
+
+
 def local_scatter(residuals: np.ndarray, window: int = 9) -> float:
     """RMS (same unit) of residuals ordered along the outline about their running mean over
     ``window`` samples, scaled by ``sqrt(w / (w - 1))`` so that white noise gives its std."""
@@ -173,51 +190,87 @@ def _local_scatter_nb(r, window):
     return np.sqrt(s / n * window / (window - 1))
 
 
-def running_mean(values: np.ndarray, window: int) -> np.ndarray:
-    """Mean of ``values`` (N,) over ``window`` samples centred on each (shorter at the ends),
-    as :func:`local_scatter` takes it."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    n = v.size
-    c = np.concatenate([[0.0], np.cumsum(v)])
-    h = int(window) // 2
+def triangle_filter(J: np.ndarray, window: int) -> np.ndarray:
+    """``K J`` (N, p) for rows J (N, p) and ``K_ij = max(0, 1 - |i - j| / window)``: the box
+    sums over every placement of the window, summed again over the placements that hold
+    each row (``K = B B^T / window``, B the box), in O(N p)."""
+    J = np.asarray(J, dtype=np.float64)
+    if J.ndim == 1:
+        return triangle_filter(J[:, None], window)[:, 0]
+    n, w = J.shape[0], int(window)
+    c = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(J, axis=0)])
+    k = np.arange(n + w - 1)
+    s = c[np.minimum(k + 1, n)] - c[np.maximum(k + 1 - w, 0)]  # placement k: rows k-w+1..k
+    cs = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(s, axis=0)])
     i = np.arange(n)
-    lo, hi = np.maximum(i - h, 0), np.minimum(i + h + 1, n)
-    return (c[hi] - c[lo]) / (hi - lo)
-
-
-def systematic_misfit_variance(residuals: np.ndarray, window: int) -> float:
-    """Variance (px^2) of the smooth, systematic part of residuals (N,) ordered along the
-    outline: the power of their running mean over ``window`` less the part the noise puts
-    there (``sigma_n^2 tau_n / window``, the variance of a mean of ``window`` correlated
-    samples, with ``sigma_n`` and ``tau_n`` of the scatter about the running mean); >= 0."""
-    r = np.asarray(residuals, dtype=np.float64).ravel()
-    if r.size < window + 2:
-        return 0.0
-    smooth = running_mean(r, window)
-    scatter = r - smooth
-    noise2 = float(np.mean(scatter**2)) * window / (window - 1)
-    return max(float(np.mean(smooth**2)) - noise2 * correlation_time(scatter) / window, 0.0)
+    return (cs[i + w] - cs[i]) / w  # placements i..i+w-1 hold row i
 
 
 def triangle_kernel_gram(J: np.ndarray, window: int) -> np.ndarray:
     """``J^T K J`` (p, p) for rows J (N, p) ordered along the outline and the triangular
     autocorrelation ``K_ij = max(0, 1 - |i - j| / window)`` (that of a running mean over
-    ``window`` samples): ``K = B B^T / window`` with B the window's box over every placement,
-    so ``J^T K J = sum_k s_k s_k^T / window``, s_k the rows' sum over placement k."""
+    ``window`` samples of white noise)."""
     J = np.asarray(J, dtype=np.float64)
-    n, w = J.shape[0], int(window)
-    c = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(J, axis=0)])
-    k = np.arange(n + w - 1)
-    s = c[np.minimum(k + 1, n)] - c[np.maximum(k + 1 - w, 0)]
-    return s.T @ s / w
+    return J.T @ triangle_filter(J, window)
 
 
-def misfit_information(J_ordered: np.ndarray, residuals_ordered: np.ndarray, window: int):
+def systematic_misfit_variance(
+    residuals: np.ndarray,
+    window: int,
+    rows: np.ndarray | None = None,
+    hat_rows: np.ndarray | None = None,
+    first_lag: int | None = None,
+) -> float:
+    """Variance (px^2, >= 0) of a systematic error of triangular autocorrelation over
+    ``window`` points (``sigma_s^2 max(0, 1 - |k| / window)``) in residuals (N,) ordered
+    along the outline, by the method of moments on their lag products ``g_k = sum_i r_i
+    r_i+k`` for lags ``first_lag..window - 1``. By default ``first_lag`` is the lag where
+    :func:`correlation_time` stops summing (:func:`correlation_length`), at least 3: the
+    correlation up to there is the noise's, which the correlation time already counts (a
+    point or two on a mask's outline, ``tau`` 1.5-2; a few more on a smoothed noise).
+
+    The fit removes the part of the error its pose can mimic, so the residuals are ``R e``
+    with ``R = I - P``, P the view's block of the fit's hat matrix ``P = hat_rows rows^T``
+    (``hat_rows = w J H^-1``, ``rows = J`` (N, p), same order); the expected lag products
+    are then ``sigma_s^2 a_k``, ``a_k = tr(S_k R K R^T)`` (S_k the lag-k shift), and
+    ``sigma_s^2 = sum g_k a_k / sum a_k^2``. Without rows, ``R = I``. Monte Carlo
+    (tests/test_uncertainty.py): within a few per cent for such an error; an error
+    correlated over longer stretches than ``window`` is underestimated."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    n, w = r.size, int(window)
+    if first_lag is None:
+        first_lag = max(3, correlation_length(r))
+    ks = np.arange(int(first_lag), w)
+    if n < 2 * w or ks.size == 0:
+        return 0.0
+    g = np.array([r[:-k] @ r[k:] for k in ks])
+    a = (n - ks) * (1.0 - ks / w)  # tr(S_k K)
+    if rows is not None and hat_rows is not None:
+        J = np.asarray(rows, dtype=np.float64)
+        Q = np.asarray(hat_rows, dtype=np.float64)  # P = Q J^T
+        KJ = triangle_filter(J, w)  # K J, so P K = Q (K J)^T and P K P^T = Q (J^T K J) Q^T
+        QJKJ = Q @ (J.T @ KJ)
+        for m, k in enumerate(ks):
+            # tr(S_k P K) + tr(S_k K P^T) and tr(S_k P K P^T): (i + k, i) entries summed
+            pk = np.sum(Q[k:] * KJ[:-k]) + np.sum(KJ[k:] * Q[:-k])
+            pkp = np.sum(QJKJ[k:] * Q[:-k])
+            a[m] += pkp - pk
+    den = float(a @ a)
+    return max(float(g @ a) / den, 0.0) if den > 0 else 0.0
+
+
+def misfit_information(
+    J_ordered: np.ndarray,
+    residuals_ordered: np.ndarray,
+    window: int,
+    hat_rows: np.ndarray | None = None,
+) -> np.ndarray:
     """The middle of the sandwich for one view's systematic misfit: ``sigma_s^2 J^T K J``
-    (p, p, px^2 times the rows' units squared; weights not applied), with ``sigma_s^2`` from
-    :func:`systematic_misfit_variance` and K from :func:`triangle_kernel_gram`, rows J (N, p)
-    and residuals (N,) in the same order along the outline."""
-    s2 = systematic_misfit_variance(residuals_ordered, window)
+    (p, p; weights not applied), with ``sigma_s^2`` from :func:`systematic_misfit_variance`
+    (``hat_rows``: the view's ``w J H^-1`` in the same order, for the fit's absorption) and K
+    the triangle over ``window``; rows J (N, p) and residuals (N,) ordered along the
+    outline."""
+    s2 = systematic_misfit_variance(residuals_ordered, window, J_ordered, hat_rows)
     if s2 <= 0.0:
         return np.zeros((J_ordered.shape[1], J_ordered.shape[1]))
     return s2 * triangle_kernel_gram(J_ordered, window)
@@ -306,6 +359,7 @@ __all__ = [
     "CHI2_3_95",
     "calibration_covariance",
     "chi2_3_quantile",
+    "correlation_length",
     "correlation_time",
     "coverage",
     "local_scatter",
@@ -313,7 +367,7 @@ __all__ = [
     "nees",
     "offset_covariance",
     "pixel_calibration_jacobian",
-    "running_mean",
     "systematic_misfit_variance",
+    "triangle_filter",
     "triangle_kernel_gram",
 ]

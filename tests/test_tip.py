@@ -245,8 +245,9 @@ def test_covariance_matches_monte_carlo(rig, arc_frame):
     """One rendered frame, its outlines perturbed 60 times with known correlated noise: the
     empirical covariance of the refined tip against the predicted one (the mean of the trials').
 
-    Measured: eigenvalues of C_pred^-1 C_emp 0.70-1.15, mean NEES 2.85 about the trials' mean
-    and 3.03 about the truth. The bounds allow a factor 2.5 in variance either way: the extreme
+    Measured: eigenvalues of C_pred^-1 C_emp 0.48-0.83, mean NEES 2.36 about the truth (the
+    noise term alone 0.61-0.92 and 2.71: the outline's offset and systematic misfit terms,
+    pipeline/uncertainty.py, add 10-25 % where there is neither). The bounds allow a factor 2.5 in variance either way: the extreme
     eigenvalues of a 60-sample covariance scatter by ~+-40 %, and the prediction also holds the
     fixed staircase of this one frame's digitised edges, which the trials' scatter about their
     mean does not. Without the correlation time (tau = 1: the points as independent) the

@@ -195,3 +195,110 @@ def test_compiled_outline_statistics_match_the_numpy_reference():
             got, ref = correlation_time(r, lag, rho), _correlation_time_numpy(r, lag, rho)
             assert got == pytest.approx(ref, rel=1e-12)
     assert correlation_time(series[1]) > 3.0  # a moving average of 7 is correlated
+
+
+# ---------------------------------------------------------------------------------------------
+# the outline's errors that its noise does not describe: a systematic misfit and a common offset
+
+
+def _half_capsule(n_side: int = 80, n_cap: int = 80, radius_px: float = 40.0):
+    """A magnet's image outline ordered along it (points (N, 2), outward normals (N, 2)): one
+    straight side, the semicircular cap, the other side; its pose a 2-D shift b, which moves a
+    residual (signed distance, outward) by ``-n . b``."""
+    th = np.linspace(-np.pi / 2, np.pi / 2, n_cap)
+    nrm = np.vstack(
+        [np.tile([0.0, -1.0], (n_side, 1)), np.column_stack([np.cos(th), np.sin(th)]),
+         np.tile([0.0, 1.0], (n_side, 1))]
+    )  # fmt: skip
+    return -nrm  # d residual / d shift
+
+
+def _ma_field(rng, n: int, length: int, sigma: float) -> np.ndarray:
+    """A stationary error of triangular autocorrelation over ``length`` and std ``sigma``."""
+    f = np.convolve(rng.normal(size=n + length - 1), np.ones(length), "valid")
+    return f * sigma / np.sqrt(length)
+
+
+def test_triangle_kernel_matches_the_dense_matrix():
+    from pipeline.uncertainty import triangle_filter, triangle_kernel_gram
+
+    rng = np.random.default_rng(4)
+    for n, w in ((240, 25), (30, 25), (7, 5)):
+        J = rng.normal(size=(n, 5))
+        i = np.arange(n)
+        K = np.maximum(0.0, 1.0 - np.abs(i[:, None] - i[None, :]) / w)
+        np.testing.assert_allclose(triangle_filter(J, w), K @ J, atol=1e-12)
+        np.testing.assert_allclose(triangle_kernel_gram(J, w), J.T @ K @ J, atol=1e-10)
+
+
+def test_systematic_misfit_against_monte_carlo():
+    """A shifted outline with white noise (0.25 px) plus an error correlated over the window
+    (0.15 px), fitted 1500 times: the fit's empirical covariance against the sandwich of the
+    frame's own estimate (the mean of the trials'). Measured: the estimated variance 0.0211
+    against 0.0225 px^2 (the fit's absorption accounted for; without it 0.0143), the
+    predicted variances 0.93-0.98 of the empirical ones; bound 0.8-1.2 (the Monte Carlo's
+    own sd of a variance is ~4 %). White noise alone: an estimated variance under 5 % of the
+    error's (the positive part of a zero-mean estimate)."""
+    from pipeline.uncertainty import misfit_information, systematic_misfit_variance
+
+    rng = np.random.default_rng(5)
+    J = _half_capsule()
+    n, W, sn = J.shape[0], 25, 0.25
+    w = 1.0 / sn**2
+    Hinv = np.linalg.inv(w * J.T @ J)
+    for ss in (0.0, 0.15):
+        errs, preds, ests = [], [], []
+        for _ in range(1500):
+            e = _ma_field(rng, n, W, ss) + sn * rng.normal(size=n)
+            b = -np.linalg.solve(J.T @ J, J.T @ e)
+            r = e + J @ b
+            ests.append(systematic_misfit_variance(r, W, J, w * J @ Hinv))
+            M = w**2 * misfit_information(J, r, W, hat_rows=w * J @ Hinv)
+            errs.append(b)
+            preds.append(Hinv + Hinv @ M @ Hinv)
+        E = np.array(errs)
+        emp, pred = E.T @ E / len(E), np.mean(preds, axis=0)
+        if ss == 0.0:
+            assert np.mean(ests) < 0.05 * 0.15**2
+            continue
+        assert np.mean(ests) == pytest.approx(ss**2, rel=0.15)
+        ratio = np.diag(pred) / np.diag(emp)
+        print("misfit: estimated", np.mean(ests), "predicted / empirical", ratio)
+        assert np.all((0.8 < ratio) & (ratio < 1.2))
+        # the noise term alone (the covariance before) holds a fraction of it
+        assert np.all(np.diag(Hinv) / np.diag(emp) < 0.3)
+
+
+def test_common_offset_against_monte_carlo():
+    """Each trial's outline offset by an unknown common amount (std s_d; a threshold off a
+    blurred edge's middle) plus white noise: the fit's empirical covariance against the mean
+    predicted one, and the NEES (2 parameters). Measured: predicted / empirical variance
+    0.99-1.01 for s_d 0.1 and 0.2 px, mean NEES 2.1-2.2; with no offset (s_d = 0) the
+    prediction is 6-22 % high (the positive part of the offset's square). Bounds: 0.85-1.15,
+    and 1.0-1.35 for no offset."""
+    from pipeline.uncertainty import offset_covariance
+
+    rng = np.random.default_rng(6)
+    J = _half_capsule()
+    n, sn = J.shape[0], 0.25
+    w = 1.0 / sn**2
+    Hinv = np.linalg.inv(w * J.T @ J)
+    for sd in (0.0, 0.1, 0.2):
+        errs, preds = [], []
+        for _ in range(2000):
+            e = sd * rng.normal() + sn * rng.normal(size=n)
+            b = -np.linalg.solve(J.T @ J, J.T @ e)
+            r = e + J @ b
+            errs.append(b)
+            preds.append(Hinv + offset_covariance([J], [w], [r], Hinv, np.ones(2)))
+        E = np.array(errs)
+        emp, pred = E.T @ E / len(E), np.mean(preds, axis=0)
+        ratio = np.diag(pred) / np.diag(emp)
+        nees_mean = np.mean([x @ np.linalg.solve(C, x) for x, C in zip(E, preds, strict=True)])
+        print("offset", sd, "predicted / empirical", ratio, "NEES", nees_mean)
+        lo, hi = (1.0, 1.35) if sd == 0.0 else (0.85, 1.15)
+        assert np.all((lo < ratio) & (ratio < hi))
+        if sd > 0:
+            assert 1.7 < nees_mean < 2.4
+            # without the term the offset's share along the cap's axis is missed
+            assert Hinv[0, 0] / emp[0, 0] < 0.5
