@@ -237,6 +237,8 @@ def segment_one(
         raw = threshold_near(ds, weak, near, ymap, xmap)
     else:
         ds = d
+        if raw is None:  # a translucent tube not smoothed (translucent_edge_sigma_px = 0)
+            raw = threshold_near(ds, weak, near, ymap, xmap)
     shape = float("nan")
     if translucent:  # the edge of the chord (translucent.py)
         shape = chord_cut(raw, ds, prior.tube_width_px, s_edge, cfg.translucent_edge_fraction)

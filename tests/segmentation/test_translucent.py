@@ -90,6 +90,18 @@ def test_a_translucent_tube_at_cnr_2_is_cut_at_its_outline():
         assert (mask & truth).sum() / (mask | truth).sum() >= 0.95
 
 
+def test_an_unsmoothed_translucent_tube_is_still_cut():
+    """translucent_edge_sigma_px = 0 (and edge_snr's own smoothing < 0.5 px) on a CNR 15
+    tube taken as translucent: the unsmoothed signed difference, thresholded, then the
+    chord's edge (at low CNR the smoothing is what makes the edge: IoU 0.77 at CNR 4.5)."""
+    img, bg, truth, prior = _scene("chord", 15.0)
+    cfg = SegmentationConfig(translucent_edge_sigma_px=0.0, translucent_cnr=30.0, edge_snr=1.0)
+    mask, q = segment_one(img, bg, cfg, "c", prior=prior)
+    assert q["translucent"] == 1.0 and q["edge_sigma_px"] == 0.0
+    assert (mask & truth).sum() / (mask | truth).sum() >= 0.97
+    assert _mean_radius_px(mask) == pytest.approx(R_PX, abs=0.3)
+
+
 def test_an_opaque_tube_at_cnr_2_is_cut_at_half_its_contrast():
     """The chord's rim level (~0.2 of the peak) would put a step's edge ~1.5 px outside: the
     profile's measured shape (flat: ~0.83, a chord ~0.62) tells the step, cut at half its peak."""
