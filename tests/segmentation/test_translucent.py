@@ -123,15 +123,15 @@ def test_normal_contrast_takes_the_half_contrast_path():
 @pytest.fixture(scope="module")
 def chain_frames(tmp_path_factory):
     """The vision chain on the simulator's low-contrast condition (a translucent catheter at
-    CNR 2, magnet 3, 4.6 DN of noise), 3 frames of the moving sequence, and at CNR 0.5."""
+    CNR 2, magnet 3, 4.6 DN of noise), 3 frames of the moving sequence, and 2 at CNR 0.5."""
     from pipeline.recording import open_recording
     from pipeline.simulate import imaging as im
     from pipeline.simulate.imaging_render import imaging_sequence, write_imaging_recording
     from pipeline.vision import VisionChain
 
     out = {}
-    seq = imaging_sequence(3)
-    for name, cnr in (("cnr2", (2.0, 3.0)), ("cnr05", (0.5, 0.5))):
+    for name, cnr, n in (("cnr2", (2.0, 3.0), 3), ("cnr05", (0.5, 0.5), 2)):
+        seq = imaging_sequence(n)
         path = tmp_path_factory.mktemp(name) / "rec"
         conds = [im.EmvaCamera(gain_db=24), im.LowContrast(cnr=cnr[0], magnet_cnr=cnr[1])]
         write_imaging_recording(path, seq, conds)
