@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -16,6 +18,8 @@ from pipeline.uncertainty import (
     nees,
     pixel_calibration_jacobian,
 )
+
+RIG_PATH = Path(__file__).resolve().parents[1] / "calibration" / "rigs" / "bigmag_synthetic.yaml"
 
 
 def _random_cov(rng) -> np.ndarray:
@@ -232,41 +236,40 @@ def test_triangle_kernel_matches_the_dense_matrix():
 
 
 def test_systematic_misfit_against_monte_carlo():
-    """A shifted outline with white noise (0.25 px) plus an error correlated over the window
-    (0.15 px), fitted 1500 times: the fit's empirical covariance against the sandwich of the
-    frame's own estimate (the mean of the trials'). Measured: the estimated variance 0.0211
-    against 0.0225 px^2 (the fit's absorption accounted for; without it 0.0143), the
-    predicted variances 0.93-0.98 of the empirical ones; bound 0.8-1.2 (the Monte Carlo's
-    own sd of a variance is ~4 %). White noise alone: an estimated variance under 5 % of the
-    error's (the positive part of a zero-mean estimate)."""
-    from pipeline.uncertainty import misfit_information, systematic_misfit_variance
+    """A shifted outline with noise (0.25 px; white, or correlated over ~3 points) plus an
+    error correlated over the window (0.15 px), fitted 1000 times and weighted as
+    pipeline/tip.py does (1 / (mean r^2 x tau)): the fit's empirical variance against the mean
+    predicted one. Measured, predicted / empirical: the noise term alone 0.52-0.59; with the
+    systematic misfit's sandwich 0.94-1.19; without that error 1.06-1.26 (the positive part of
+    a zero-mean estimate); an error correlated over twice the window is underestimated
+    (0.60-0.66, not asserted). Bounds: 0.8-1.35 (the Monte Carlo's own sd of a variance ~4 %,
+    and the positive part's bias)."""
+    from pipeline.uncertainty import misfit_information
 
     rng = np.random.default_rng(5)
     J = _half_capsule()
     n, W, sn = J.shape[0], 25, 0.25
-    w = 1.0 / sn**2
-    Hinv = np.linalg.inv(w * J.T @ J)
-    for ss in (0.0, 0.15):
-        errs, preds, ests = [], [], []
-        for _ in range(1500):
-            e = _ma_field(rng, n, W, ss) + sn * rng.normal(size=n)
+    for ss, correlated in ((0.15, False), (0.15, True), (0.0, False)):
+        errs, base, total = [], [], []
+        for _ in range(1000):
+            white = rng.normal(size=n + 2)
+            noise = np.convolve(white, [0.5, 0.7, 0.5], "valid") / np.sqrt(0.99)
+            e = _ma_field(rng, n, W, ss) + sn * (noise if correlated else white[:n])
             b = -np.linalg.solve(J.T @ J, J.T @ e)
             r = e + J @ b
-            ests.append(systematic_misfit_variance(r, W, J, w * J @ Hinv))
+            w = 1.0 / (max(np.mean(r**2), 1e-4) * correlation_time(r))
+            Hinv = np.linalg.inv(w * J.T @ J)
             M = w**2 * misfit_information(J, r, W, hat_rows=w * J @ Hinv)
             errs.append(b)
-            preds.append(Hinv + Hinv @ M @ Hinv)
+            base.append(Hinv)
+            total.append(Hinv + Hinv @ M @ Hinv)
         E = np.array(errs)
-        emp, pred = E.T @ E / len(E), np.mean(preds, axis=0)
-        if ss == 0.0:
-            assert np.mean(ests) < 0.05 * 0.15**2
-            continue
-        assert np.mean(ests) == pytest.approx(ss**2, rel=0.15)
-        ratio = np.diag(pred) / np.diag(emp)
-        print("misfit: estimated", np.mean(ests), "predicted / empirical", ratio)
-        assert np.all((0.8 < ratio) & (ratio < 1.2))
-        # the noise term alone (the covariance before) holds a fraction of it
-        assert np.all(np.diag(Hinv) / np.diag(emp) < 0.3)
+        emp = np.diag(E.T @ E / len(E))
+        ratio = np.diag(np.mean(total, axis=0)) / emp
+        print("misfit", ss, correlated, "noise term", np.diag(np.mean(base, axis=0)) / emp, ratio)
+        assert np.all((0.8 < ratio) & (ratio < 1.35))
+        if ss > 0:  # the noise term alone misses the correlated error
+            assert np.all(np.diag(np.mean(base, axis=0)) / emp < 0.7)
 
 
 def test_common_offset_against_monte_carlo():
@@ -302,3 +305,51 @@ def test_common_offset_against_monte_carlo():
             assert 1.7 < nees_mean < 2.4
             # without the term the offset's share along the cap's axis is missed
             assert Hinv[0, 0] / emp[0, 0] < 0.5
+
+
+def test_refined_tip_covers_a_threshold_off_the_edge():
+    """End to end (pipeline/tip.py): a rendered magnet, its masks blurred (1 px, as motion or
+    defocus does) and each view thresholded at a level drawn per trial (0.5 +- 0.07: the
+    threshold off the edge's middle moves every edge point of the view by ~0.18 px alike)
+    plus correlated noise; the refined tip's errors against its covariance over 40 trials.
+    Measured: coverage 0.975, mean NEES 3.1 (the covariance without the offset and misfit
+    terms: 0.65 and 6.4).
+    Bounds: coverage >= 0.85 and mean NEES 1.5-4.5 (40 trials: sd of the NEES mean ~0.4)."""
+    import cv2
+
+    from calibration import Rig
+    from pipeline.fitting import linkfit_from_joints
+    from pipeline.simulate.catheter import bigmag_catheter
+    from pipeline.simulate.render import Renderer
+    from pipeline.tip import refine_tip
+
+    rig = Rig.load(RIG_PATH)
+    cat = bigmag_catheter()
+    s = np.linspace(0.0, cat.length_m, 401)
+    kappa, normal = 20.0, np.array([0.0, np.cos(0.3), np.sin(0.3)])
+    pts = (np.sin(kappa * s) / kappa)[:, None] * np.array([1.0, 0, 0]) + (
+        (1 - np.cos(kappa * s)) / kappa
+    )[:, None] * normal
+    masks = Renderer(rig, cat).masks(pts, s_m=s)
+    fit = linkfit_from_joints(pts[np.linspace(0, 400, 6).round().astype(int)])
+    rng = np.random.default_rng(7)
+    errs, covs = [], []
+    for _ in range(40):
+        trial = {}
+        for n, m in masks.items():
+            uv = rig.cameras[n].project(pts[-120:])
+            x0, y0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 30, 0)
+            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 30
+            soft = cv2.GaussianBlur(m[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.0)
+            noise = cv2.GaussianBlur(rng.normal(size=soft.shape).astype(np.float32), (0, 0), 1.0)
+            level = 0.5 + 0.07 * rng.normal()
+            mm = m.copy()
+            mm[y0:y1, x0:x1] = (soft + 0.05 * noise / noise.std()) > level
+            trial[n] = mm
+        res = refine_tip(fit, trial, rig.cameras, cat)
+        errs.append(res.tip_world - pts[-1])
+        covs.append(res.cov_world_m2)
+    res = coverage(errs, covs)
+    print(res)
+    assert res["coverage"] >= 0.85
+    assert 1.5 < res["nees_mean"] < 4.5
