@@ -45,9 +45,9 @@ from scipy.spatial import cKDTree
 
 from calibration import Camera
 from pipeline.centerline_kernels import (
-    accumulate_camera_nb,
     arc_nb,
     band_sums_nb,
+    cameras_system_nb,
     centerline_system_nb,
     distance_to_polyline_nb,
     end_face_nb,
@@ -241,6 +241,15 @@ def refine_centerline(
         reach = f_px * (catheter.body_radius_m + 0.5e-3) / max(z_min, 1e-9) + max(gate_px)
         outline[name] = _outline(cam, mask, P0, reach, rim_world)
         shape[name] = mask.shape
+    # the cameras stacked for the compiled iteration, their outlines end to end
+    cams = (
+        np.stack([cameras[k].T_cam_world for k in names]),
+        np.stack([cameras[k].K for k in names]),
+        np.stack([cameras[k].dist for k in names]),
+        np.array([shape[k][:2] for k in names], dtype=np.int64),
+        np.ascontiguousarray(np.concatenate([outline[k] for k in names]), dtype=np.float64),
+        np.concatenate([[0], np.cumsum([outline[k].shape[0] for k in names])]).astype(np.int64),
+    )
     n = P.shape[0]
     r = float(catheter.body_radius_m)
     centres = {name: cameras[name].center_world for name in names}  # once (each inverts a pose)
@@ -263,16 +272,14 @@ def refine_centerline(
                 u = np.linspace(0.0, s_p[-1], n)
                 P = np.column_stack([np.interp(u, s_p, P[:, a]) for a in range(3)])
         T = _tangents(P)
-        # normal equations of the 3n corrections, assembled as (n, 3, 3) blocks plus the band
-        A = np.zeros((n, 3, 3))
-        b = np.zeros((n, 3))
+        # normal equations of the 3n corrections, assembled as (n, 3, 3) blocks plus the band:
+        # each camera's midlines (:func:`_midlines`), A += w a a^T, b += w d a (the axis'
+        # image is d px along the normal: a . dx = d), all cameras in one compiled call
+        A, b, share, rms, edge = cameras_system_nb(*cams, P, T, r, float(gate), 1e-6)
         cover = {}
-        for name in names:
-            a, d, w, edge_px = _midlines(cameras[name], outline[name], shape[name], P, T, r, gate)
-            # A += w a a^T, b += w d a (the axis' image is d px along the normal: a . dx = d)
-            share, rms = accumulate_camera_nb(A, b, a, d, w)
-            cover[name] = float(share)
-            stats[name] = (float(rms), cover[name], edge_px)
+        for c, name in enumerate(names):
+            cover[name] = float(share[c])
+            stats[name] = (float(rms[c]), cover[name], float(edge[c]))
         if sum(c >= min_coverage for c in cover.values()) < 2:
             raise ValueError(
                 "refine_centerline: the silhouettes show too little of the body "
@@ -311,7 +318,7 @@ def refine_centerline(
             )
         dx = dx.reshape(n, 3)
         P = P + dx
-        if np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6 and not refine_ends:
+        if not refine_ends and np.sqrt(np.mean(np.sum(dx**2, axis=1))) < 1e-6:
             break
     # the body's end joins the magnet's proximal cap (its pose from the silhouettes) or the
     # input's magnet part

@@ -547,3 +547,29 @@ def hull_box_nb(hull, margin):
         pts[i, 0] = np.int32(np.rint((np.float64(hull[i, 0]) - b00) * 16))
         pts[i, 1] = np.int32(np.rint((np.float64(hull[i, 1]) - b01) * 16))
     return b00, b01, b10 - b00, b11 - b01, pts
+
+
+@njit(cache=True, nogil=True)
+def cameras_system_nb(Ts, Ks, dists, shapes, cr_all, cr_off, P, T, r, gate, h_m):
+    """One centerline iteration's camera part (pipeline/centerline.py ``refine_centerline``)
+    for cameras c = 0..C-1 (poses ``Ts`` (C, 4, 4), intrinsics ``Ks``, distortions
+    ``dists``, image shapes (C, 2) as (H, W), outline points ``cr_all[cr_off[c]:cr_off[c +
+    1]]``): each camera's midlines (:func:`midlines_nb`) into the normal equations' blocks A
+    (n, 3, 3) and right-hand side b (n, 3) (:func:`accumulate_camera_nb`), in camera order.
+    Returns (A, b, per camera: share of samples measured, RMS offset px, edge scatter px).
+    Why one call: two wrapped calls a camera and iteration, each with its conversions."""
+    n = P.shape[0]
+    C = Ts.shape[0]
+    A = np.zeros((n, 3, 3))
+    b = np.zeros((n, 3))
+    share = np.empty(C)
+    rms = np.empty(C)
+    edge = np.empty(C)
+    for c in range(C):
+        a, d, w, edge_px = midlines_nb(
+            Ts[c], Ks[c], dists[c], shapes[c], cr_all[cr_off[c] : cr_off[c + 1]], P, T, r, gate,
+            h_m,
+        )  # fmt: skip
+        share[c], rms[c] = accumulate_camera_nb(A, b, a, d, w)
+        edge[c] = edge_px
+    return A, b, share, rms, edge

@@ -124,6 +124,7 @@ class TipRefinement:
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
 _COS, _SIN = np.cos(_PHI)[:, None], np.sin(_PHI)[:, None]
+_COS1, _SIN1 = _COS[:, 0].copy(), _SIN[:, 0].copy()  # contiguous, for the compiled loop
 
 
 def _basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -571,7 +572,7 @@ def _compiled_loop(
     off = np.concatenate([[0], np.cumsum([pts[n].shape[0] for n in names])]).astype(np.int64)
     status, x, it, converged, cnt, d, Jn, nrm, along, Pk, bad = tip_gauss_newton_nb(
         np.ascontiguousarray(x, dtype=np.float64),
-        u0, e1, e2, r * _RIM_SCALE, length, _COS[:, 0].copy(), _SIN[:, 0].copy(), steps,
+        u0, e1, e2, r * _RIM_SCALE, length, _COS1, _SIN1, steps,
         h_world_m,
         np.stack([c.T_cam_world for c in cams]), np.stack([c.K for c in cams]),
         np.stack([c.dist for c in cams]),

@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from pipeline.refine_kernels import camera_rows_nb, rim_image_nb, rim_world_nb
+from calibration.camera import _project_nb
+from pipeline.refine_kernels import camera_rows_nb, rim_world_nb
 from pipeline.uncertainty import _correlation_time_nb
 
 
@@ -53,6 +54,45 @@ def convex_hull_nb(uv):
         hull[k] = p
         k += 1
     return hull[: max(k - 1, 1)].copy()
+
+
+@njit(cache=True, nogil=True)
+def _rim_image_hull_nb(rim, Jw, axis_ends, T, K, dist, h):
+    """pipeline/refine_kernels.py ``rim_image_nb`` and the hull of the rim's pixels, with
+    the Jacobian rows of the hull's vertices only (the rows are used there alone): the rim
+    and the axis ends projected, the hull, then the hull vertices moved by ``h`` m along each
+    world axis (forward differences). Why: ~60 % of the rim samples are not hull vertices,
+    and their three moved projections a camera and iteration were spent for nothing; each
+    point is projected on its own, so the values are rim_image_nb's."""
+    m = rim.shape[0]
+    P = np.empty((m + 2, 3))
+    for i in range(m):
+        for a in range(3):
+            P[i, a] = rim[i, a]
+    for a in range(3):
+        P[m, a] = axis_ends[0, a]
+        P[m + 1, a] = axis_ends[1, a]
+    uv_all = _project_nb(P, T, K, dist)
+    uv = uv_all[:m].copy()
+    hidx = convex_hull_nb(uv)
+    nh = hidx.shape[0]
+    P3 = np.empty((3 * nh, 3))
+    for q in range(nh):
+        i = hidx[q]
+        for j in range(3):
+            for a in range(3):
+                P3[j * nh + q, a] = rim[i, a] + h if a == j else rim[i, a] + 0.0
+    uv3 = _project_nb(P3, T, K, dist)
+    Juv = np.zeros((m, 2, 5))
+    Jp = np.empty(3)
+    for q in range(nh):
+        i = hidx[q]
+        for a in range(2):
+            for j in range(3):
+                Jp[j] = (uv3[j * nh + q, a] - uv[i, a]) / h
+            for k in range(5):
+                Juv[i, a, k] = Jp[0] * Jw[i, 0, k] + Jp[1] * Jw[i, 1, k] + Jp[2] * Jw[i, 2, k]
+    return uv, Juv, uv_all[m:].copy(), hidx
 
 
 @njit(cache=True, nogil=True)
@@ -122,8 +162,9 @@ def tip_gauss_newton_nb(
         A = np.zeros((5, 5))
         rhs = np.zeros(5)
         for c in range(C):
-            uv, Juv, a_img = rim_image_nb(rim, Jw, axis_ends, Ts[c], Ks[c], dists[c], h_world)
-            hidx = convex_hull_nb(uv)
+            uv, Juv, a_img, hidx = _rim_image_hull_nb(
+                rim, Jw, axis_ends, Ts[c], Ks[c], dists[c], h_world
+            )
             o0, o1 = pts_off[c], pts_off[c + 1]
             n_act = 0
             for i in range(o0, o1):
