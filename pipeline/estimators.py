@@ -110,9 +110,11 @@ class ObserverEstimator:
         T_world_base,
         delay_s: float = 0.0,
         degraded_inflation: float = 1.0,
+        angles: ChainAngles | None = None,
     ):
         self.name, self.observer = name, observer
         self.catheter, self.T = catheter, T_world_base
+        self.angles = angles or ChainAngles(catheter, T_world_base)
         self.field = _Delayed(delay_s)
         self.degraded_inflation = float(degraded_inflation)
         self.last = None
@@ -124,7 +126,7 @@ class ObserverEstimator:
         theta = None
         if fit is not None:
             n = self.observer.n_vision
-            theta = vision_chain_angles([fit], self.catheter, n, self.T)[0]
+            theta = self.angles([fit], n)[0]
         if isinstance(self.observer, ExtendedKalmanFilter):
             # The EKF also fuses the silhouettes' refined tip (None when refused); a degraded
             # frame's measurement counts for less (issue 13: the observers use the quality).
@@ -167,6 +169,33 @@ def vision_chain_angles(
     return theta
 
 
+class ChainAngles:
+    """:func:`vision_chain_angles` of one catheter and base pose, each fit's angles computed
+    once per chain length and kept while the fit lives (``id`` keys hold the fit too).
+
+    Why: pass 2 takes the same angles of every frame five times (both identifications, the
+    EKF's noise estimate, both observers), ~1 ms each in Python: ~5 s of a 1640-frame run.
+    Each fit's angles are :func:`vision_chain_angles` of that fit alone, as in the loop there,
+    so they are the same numbers.
+    """
+
+    def __init__(self, catheter, T_world_base) -> None:
+        self.catheter, self.T = catheter, T_world_base
+        self._memo: dict[tuple[int, int], tuple[LinkFit, np.ndarray]] = {}
+
+    def __call__(self, fits: Sequence[LinkFit | None], n: int) -> np.ndarray:
+        theta = np.full((len(fits), n, 2), np.nan)
+        for f, fit in enumerate(fits):
+            if fit is None:
+                continue
+            hit = self._memo.get((id(fit), n))
+            if hit is None or hit[0] is not fit:
+                hit = (fit, vision_chain_angles([fit], self.catheter, n, self.T)[0])
+                self._memo[(id(fit), n)] = hit
+            theta[f] = hit[1]
+        return theta
+
+
 def smoothed_fits(vision: Sequence, config: Config, T_world_base) -> list[LinkFit | None]:
     """The fits the estimators and the identification take: each ``ok`` frame's fit, averaged
     over ``[fitting] moving_average`` frames (causal or centred); None where vision failed."""
@@ -192,6 +221,7 @@ def identify_from_vision(
     max_delay: int | None = None,
     bootstrap: int | None = None,
     method: str | None = None,
+    angles: ChainAngles | None = None,
 ) -> ComplianceModel:
     """Thesis eq. 2.35 (2.36 with ``cubic``) on a recording's vision angles and commanded fields.
 
@@ -199,6 +229,7 @@ def identify_from_vision(
     writes. Frames without vision are left out of the fit; the delay between field and shape
     is estimated by cross-correlation (``delay="auto"``) and compensated (thesis §3.4.1).
     ``n_links``, ``max_delay``, ``bootstrap``, ``method``: None takes the config's.
+    ``angles``: a pass's :class:`ChainAngles` (the same numbers, computed once).
     """
     n = n_links if n_links is not None else config.fitting.n_links
     if not isinstance(n, int) or n < 1:
@@ -211,7 +242,8 @@ def identify_from_vision(
             f"too few frames: {n_ok} with vision, identification needs "
             f"{config.prbm.identify_min_frames} ([prbm] identify_min_frames)"
         )
-    theta = vision_chain_angles(fits, rec.catheter, n, rec.T_world_base)
+    angles = angles or ChainAngles(rec.catheter, rec.T_world_base)
+    theta = angles(fits, n)
     B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
     grad = None
     if any(v.gradient_force_world_N is not None for v in vision):
@@ -282,10 +314,11 @@ def delay_s(compliance: ComplianceModel, rec) -> float:
     return float(compliance.delay_frames) / rate
 
 
-def _against_model(rec, vision, fits, model: Prbm, delay: int):
+def _against_model(rec, vision, fits, model: Prbm, delay: int, angles: ChainAngles | None = None):
     """The vision chain's angles (F, n, 2) and the identified model's angles and tips on the
     delayed fields: what the data-driven noises compare."""
-    theta = vision_chain_angles(fits, rec.catheter, model.n_links, rec.T_world_base)
+    angles = angles or ChainAngles(rec.catheter, rec.T_world_base)
+    theta = angles(fits, model.n_links)
     B = np.stack([np.asarray(v.field_world_T, dtype=np.float64) for v in vision])
     F = len(B)
     # the field acting `delay` frames later (the first frames take the first field); a delay
@@ -353,16 +386,17 @@ def tip_noise_m(rec, vision, fits, model: Prbm, delay: int, against=None) -> tup
     return noise, kin
 
 
-def _identified_models(rec, vision, fits, config: Config, want_cubic: bool):
+def _identified_models(rec, vision, fits, config: Config, want_cubic: bool, angles=None):
     """(linear ComplianceModel, its Prbm, cubic Prbm or None): from a file or from vision."""
     p, cat = config.prbm, rec.catheter
     if p.compliance_file:
         linear = ComplianceModel.load(p.compliance_file)
         cubic = linear if linear.model == "cubic" else None
     elif not want_cubic:
-        linear, cubic = identify_from_vision(rec, vision, fits, config, cubic=False), None
+        linear = identify_from_vision(rec, vision, fits, config, cubic=False, angles=angles)
+        cubic = None
     else:
-        linear, cubic = _identify_both(rec, vision, fits, config)
+        linear, cubic = _identify_both(rec, vision, fits, config, angles)
     n = linear.n_links
     model = Prbm.from_catheter(cat, n, placement="start", compliance=linear)
     cubic_model = None
@@ -371,7 +405,7 @@ def _identified_models(rec, vision, fits, config: Config, want_cubic: bool):
     return linear, model, cubic, cubic_model
 
 
-def _identify_both(rec, vision, fits, config: Config):
+def _identify_both(rec, vision, fits, config: Config, angles=None):
     """(linear, cubic) :class:`ComplianceModel`: the two identifications side by side, the
     cubic one on a second thread.
 
@@ -384,8 +418,11 @@ def _identify_both(rec, vision, fits, config: Config):
 
     pool = ThreadPoolExecutor(1, thread_name_prefix="cathtrack-identify")
     try:
-        cubic = pool.submit(identify_from_vision, rec, vision, fits, config, cubic=True)
-        linear = identify_from_vision(rec, vision, fits, config, cubic=False)
+        angles = angles or ChainAngles(rec.catheter, rec.T_world_base)
+        angles(fits, config.fitting.n_links)  # once, before the threads share them
+        kw = {"angles": angles}
+        cubic = pool.submit(identify_from_vision, rec, vision, fits, config, cubic=True, **kw)
+        linear = identify_from_vision(rec, vision, fits, config, cubic=False, **kw)
         return linear, cubic.result()
     finally:
         # an interrupt or the linear fit's error does not wait for the cubic fit to end
@@ -405,10 +442,11 @@ def build_estimators(
     g, T, cat = gravity_of(rec), rec.T_world_base, rec.catheter
     p, o = config.prbm, config.observers
     wanted = set(p.estimators)
+    angles = ChainAngles(cat, T)  # the vision angles, computed once for all of the pass
     ident = None
     if wanted & {"prbm_identified", "prbm_cubic", "luenberger", "ekf"}:
         try:
-            ident = _identified_models(rec, vision, fits, config, "prbm_cubic" in wanted)
+            ident = _identified_models(rec, vision, fits, config, "prbm_cubic" in wanted, angles)
         except ValueError as e:
             if log is not None:
                 log(f"identified estimators skipped: {e}")
@@ -433,13 +471,13 @@ def build_estimators(
         out.append(PrbmEstimator("prbm_cubic", cubic_model, g, T, delay_s=delay_s(cubic, rec)))
     if "luenberger" in wanted:
         obs = LuenbergerObserver(model, g, T, gain=o.luenberger_gain)
-        out.append(ObserverEstimator("luenberger", obs, cat, T, delay_s=d_s))
+        out.append(ObserverEstimator("luenberger", obs, cat, T, delay_s=d_s, angles=angles))
     if "ekf" in wanted:
         delay_frames = round(d_s * rec.frame_rate_hz)
         sigma = o.ekf_measurement_std_rad
         tip_std = o.ekf_tip_std_m
         if sigma is None or tip_std is None:
-            against = _against_model(rec, vision, fits, model, delay_frames)
+            against = _against_model(rec, vision, fits, model, delay_frames, angles)
             noise_tip, kin_m = tip_noise_m(rec, vision, fits, model, delay_frames, against)
             if sigma is None:
                 sigma = vision_noise_rad(rec, vision, fits, model, delay_frames, against)
@@ -473,6 +511,7 @@ def build_estimators(
                 T,
                 delay_s=d_s,
                 degraded_inflation=config.quality.degraded_inflation,
+                angles=angles,
             )
         )
     return out
