@@ -369,20 +369,28 @@ def refine_output_error(
         )
     # Two rounds: the robust scale of the start (equation-error) residuals is inflated by its
     # bias; the second round uses the scale of the first round's residuals.
+    # The finite-difference Jacobian's columns (a whole-sequence PRBM solve each, ~70 ms on
+    # 1640 frames, in a nogil kernel) on threads: the same columns in the same order.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.carving import default_threads
+
     x = p0
-    for _ in range(2):
-        r = resid(x)
-        scale = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
-        sol = least_squares(
-            resid,
-            x,
-            bounds=(lo, hi),
-            loss="soft_l1",
-            f_scale=scale,
-            x_scale="jac",
-            max_nfev=max_nfev,
-        )
-        x = sol.x
+    with ThreadPoolExecutor(default_threads(), thread_name_prefix="cathtrack-jac") as pool:
+        for _ in range(2):
+            r = resid(x)
+            scale = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
+            sol = least_squares(
+                resid,
+                x,
+                bounds=(lo, hi),
+                loss="soft_l1",
+                f_scale=scale,
+                x_scale="jac",
+                max_nfev=max_nfev,
+                workers=pool.map,
+            )
+            x = sol.x
     K1n = np.exp(sol.x[:m])
     K3n = sol.x[m:] if cubic else np.zeros(m)
     ci1 = ci3 = None
