@@ -149,14 +149,30 @@ def _correlation_time_nb(r, max_lag, rho_min):
 def correlation_length(residuals: np.ndarray, max_lag: int = 30, rho_min: float = 0.05) -> int:
     """The first lag (>= 1) whose autocorrelation of the residuals is below ``rho_min``: where
     :func:`correlation_time` stops its sum (``min(max_lag, n // 4) + 1`` if none is)."""
-    r = np.asarray(residuals, dtype=np.float64).ravel()
+    r = np.ascontiguousarray(residuals, dtype=np.float64).ravel()
+    return int(_correlation_length_nb(r, int(max_lag), float(rho_min)))
+
+
+@njit(cache=True, nogil=True)
+def _correlation_length_nb(r, max_lag, rho_min):
     n = r.size
-    c = r - r.mean()
-    var = float(c @ c)
-    if n < 8 or var <= 0:
+    if n < 8:
+        return 1
+    m = 0.0
+    for i in range(n):
+        m += r[i]
+    m /= n
+    c = r - m
+    var = 0.0
+    for i in range(n):
+        var += c[i] * c[i]
+    if var <= 0:
         return 1
     for k in range(1, min(max_lag, n // 4) + 1):
-        if float(c[:-k] @ c[k:]) / var < rho_min:
+        acc = 0.0
+        for i in range(n - k):
+            acc += c[i] * c[i + k]
+        if acc / var < rho_min:
             return k
     return min(max_lag, n // 4) + 1
 
@@ -197,13 +213,28 @@ def triangle_filter(J: np.ndarray, window: int) -> np.ndarray:
     J = np.asarray(J, dtype=np.float64)
     if J.ndim == 1:
         return triangle_filter(J[:, None], window)[:, 0]
-    n, w = J.shape[0], int(window)
-    c = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(J, axis=0)])
-    k = np.arange(n + w - 1)
-    s = c[np.minimum(k + 1, n)] - c[np.maximum(k + 1 - w, 0)]  # placement k: rows k-w+1..k
-    cs = np.concatenate([np.zeros((1, J.shape[1])), np.cumsum(s, axis=0)])
-    i = np.arange(n)
-    return (cs[i + w] - cs[i]) / w  # placements i..i+w-1 hold row i
+    # compiled (why: its cumulative sums and gathers were ~0.07 ms a view in NumPy)
+    return _triangle_filter_nb(np.ascontiguousarray(J), int(window))
+
+
+@njit(cache=True, nogil=True)
+def _triangle_filter_nb(J, w):
+    n, p = J.shape
+    c = np.zeros((n + 1, p))  # running sums of the rows
+    for i in range(n):
+        for j in range(p):
+            c[i + 1, j] = c[i, j] + J[i, j]
+    m = n + w - 1
+    cs = np.zeros((m + 1, p))  # running sums of the placements' box sums
+    for k in range(m):
+        hi, lo = min(k + 1, n), max(k + 1 - w, 0)  # placement k: rows k-w+1..k
+        for j in range(p):
+            cs[k + 1, j] = cs[k, j] + c[hi, j] - c[lo, j]
+    out = np.empty((n, p))
+    for i in range(n):  # placements i..i+w-1 hold row i
+        for j in range(p):
+            out[i, j] = (cs[i + w, j] - cs[i, j]) / w
+    return out
 
 
 def triangle_kernel_gram(J: np.ndarray, window: int) -> np.ndarray:
@@ -236,27 +267,55 @@ def systematic_misfit_variance(
     ``sigma_s^2 = sum g_k a_k / sum a_k^2``. Without rows, ``R = I``. Monte Carlo
     (tests/test_uncertainty.py): within a few per cent for such an error; an error
     correlated over longer stretches than ``window`` is underestimated."""
-    r = np.asarray(residuals, dtype=np.float64).ravel()
-    n, w = r.size, int(window)
+    r = np.ascontiguousarray(residuals, dtype=np.float64).ravel()
+    w = int(window)
+    KJ = None
+    if rows is not None and hat_rows is not None:
+        KJ = triangle_filter(rows, w)
+    return _misfit_variance(r, w, rows, hat_rows, KJ, first_lag)
+
+
+def _misfit_variance(r, w, rows, hat_rows, KJ, first_lag) -> float:
+    """:func:`systematic_misfit_variance` with ``KJ = K rows`` given (or None: no rows)."""
+    n = r.size
     if first_lag is None:
         first_lag = max(3, correlation_length(r))
-    ks = np.arange(int(first_lag), w)
-    if n < 2 * w or ks.size == 0:
+    if n < 2 * w or first_lag >= w:
         return 0.0
-    g = np.array([r[:-k] @ r[k:] for k in ks])
-    a = (n - ks) * (1.0 - ks / w)  # tr(S_k K)
-    if rows is not None and hat_rows is not None:
-        J = np.asarray(rows, dtype=np.float64)
-        Q = np.asarray(hat_rows, dtype=np.float64)  # P = Q J^T
-        KJ = triangle_filter(J, w)  # K J, so P K = Q (K J)^T and P K P^T = Q (J^T K J) Q^T
-        QJKJ = Q @ (J.T @ KJ)
-        for m, k in enumerate(ks):
-            # tr(S_k P K) + tr(S_k K P^T) and tr(S_k P K P^T): (i + k, i) entries summed
-            pk = np.sum(Q[k:] * KJ[:-k]) + np.sum(KJ[k:] * Q[:-k])
-            pkp = np.sum(QJKJ[k:] * Q[:-k])
-            a[m] += pkp - pk
-    den = float(a @ a)
-    return max(float(g @ a) / den, 0.0) if den > 0 else 0.0
+    if KJ is None:
+        e = np.zeros((n, 1))
+        return float(_misfit_moments_nb(r, e, e, e, int(first_lag), w, False))
+    J = np.ascontiguousarray(rows, dtype=np.float64)
+    Q = np.ascontiguousarray(hat_rows, dtype=np.float64)  # P = Q J^T
+    # P K = Q (K J)^T and P K P^T = Q (J^T K J) Q^T
+    QJKJ = np.ascontiguousarray(Q @ (J.T @ KJ))
+    return float(_misfit_moments_nb(r, Q, np.ascontiguousarray(KJ), QJKJ, int(first_lag), w, True))
+
+
+@njit(cache=True, nogil=True)
+def _misfit_moments_nb(r, Q, KJ, QJKJ, k0, w, absorbed):
+    """sum_k g_k a_k / sum_k a_k^2 (>= 0) over lags k0..w-1 (compiled: why, ~20 lags of a
+    few small NumPy reductions each were ~1 ms a frame)."""
+    n, p = r.size, Q.shape[1]
+    num, den = 0.0, 0.0
+    for k in range(k0, w):
+        g = 0.0
+        for i in range(n - k):
+            g += r[i] * r[i + k]
+        a = (n - k) * (1.0 - k / w)  # tr(S_k K)
+        if absorbed:
+            # tr(S_k P K) + tr(S_k K P^T) and tr(S_k P K P^T): their (i + k, i) entries
+            pk, pkp = 0.0, 0.0
+            for i in range(n - k):
+                for j in range(p):
+                    pk += Q[i + k, j] * KJ[i, j] + KJ[i + k, j] * Q[i, j]
+                    pkp += QJKJ[i + k, j] * Q[i, j]
+            a += pkp - pk
+        num += g * a
+        den += a * a
+    if den <= 0.0 or num <= 0.0:
+        return 0.0
+    return num / den
 
 
 def misfit_information(
@@ -270,10 +329,13 @@ def misfit_information(
     (``hat_rows``: the view's ``w J H^-1`` in the same order, for the fit's absorption) and K
     the triangle over ``window``; rows J (N, p) and residuals (N,) ordered along the
     outline."""
-    s2 = systematic_misfit_variance(residuals_ordered, window, J_ordered, hat_rows)
+    J = np.ascontiguousarray(J_ordered, dtype=np.float64)
+    r = np.ascontiguousarray(residuals_ordered, dtype=np.float64).ravel()
+    KJ = triangle_filter(J, int(window))  # once, for the estimate and the sandwich
+    s2 = _misfit_variance(r, int(window), J, hat_rows, KJ if hat_rows is not None else None, None)
     if s2 <= 0.0:
-        return np.zeros((J_ordered.shape[1], J_ordered.shape[1]))
-    return s2 * triangle_kernel_gram(J_ordered, window)
+        return np.zeros((J.shape[1], J.shape[1]))
+    return s2 * (J.T @ KJ)
 
 
 def offset_covariance(
@@ -295,22 +357,28 @@ def offset_covariance(
     (p,): the columns' scale in the joint solve (for its conditioning)."""
     k = len(J_by_view)
     p = H_inv.shape[0]
-    rows, rhs, S = [], [], np.zeros((p, k))
+    # the joint system's normal equations in blocks (pose scaled by ``scale``, then the
+    # offsets): [[D H D, D w_c J_c^T 1], [., w_c N_c + 1 / prior^2]] x = [D w J^T r, w_c sum r_c]
+    M = np.zeros((p + k, p + k))
+    rhs = np.zeros(p + k)
+    S = np.zeros((p, k))
+    D = np.asarray(scale, dtype=np.float64)
     for c, (J, w, r) in enumerate(zip(J_by_view, weights, residuals_by_view, strict=True)):
-        E = np.zeros((J.shape[0], k))
-        E[:, c] = 1.0
-        sw = np.sqrt(w)
-        rows.append(np.hstack([sw * J * scale, sw * E]))
-        rhs.append(sw * np.asarray(r, dtype=np.float64))
-        S[:, c] = -H_inv @ (w * J.sum(axis=0))
-    A, b = np.vstack(rows), np.concatenate(rhs)
-    M = A.T @ A
-    M[p:, p:] += np.eye(k) / prior_px**2
+        J = np.asarray(J, dtype=np.float64)
+        r = np.asarray(r, dtype=np.float64)
+        col = J.sum(axis=0)
+        JD = J * D
+        M[:p, :p] += w * (JD.T @ JD)
+        M[:p, p + c] = M[p + c, :p] = w * D * col
+        M[p + c, p + c] = w * J.shape[0] + 1.0 / prior_px**2
+        rhs[:p] += w * (JD.T @ r)
+        rhs[p + c] = w * r.sum()
+        S[:, c] = -H_inv @ (w * col)
     try:
         Minv = np.linalg.inv(M)
     except np.linalg.LinAlgError:
         return np.zeros((p, p))
-    a = (Minv @ (A.T @ b))[p:]
+    a = (Minv @ rhs)[p:]
     var = np.maximum(a * a - np.diag(Minv)[p:], 0.0)
     return (S * var) @ S.T
 

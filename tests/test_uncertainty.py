@@ -353,3 +353,52 @@ def test_refined_tip_covers_a_threshold_off_the_edge():
     print(res)
     assert res["coverage"] >= 0.85
     assert 1.5 < res["nees_mean"] < 4.5
+
+
+def _misfit_variance_numpy(r, window, J=None, Q=None):
+    """The NumPy version of systematic_misfit_variance (before it was compiled): the
+    reference, with the dense triangle K."""
+    n, w = r.size, window
+    k0 = max(3, _correlation_length_numpy(r))
+    ks = np.arange(k0, w)
+    if n < 2 * w or ks.size == 0:
+        return 0.0
+    g = np.array([r[:-k] @ r[k:] for k in ks])
+    a = (n - ks) * (1.0 - ks / w)
+    if J is not None:
+        i = np.arange(n)
+        K = np.maximum(0.0, 1.0 - np.abs(i[:, None] - i[None, :]) / w)
+        R = np.eye(n) - Q @ J.T
+        RKR = R @ K @ R.T
+        a = np.array([np.trace(RKR, offset=-k) for k in ks])
+    return max(float(g @ a / (a @ a)), 0.0)
+
+
+def _correlation_length_numpy(r, max_lag=30, rho_min=0.05):
+    c = r - r.mean()
+    var = float(c @ c)
+    if r.size < 8 or var <= 0:
+        return 1
+    for k in range(1, min(max_lag, r.size // 4) + 1):
+        if float(c[:-k] @ c[k:]) / var < rho_min:
+            return k
+    return min(max_lag, r.size // 4) + 1
+
+
+def test_compiled_misfit_variance_matches_the_dense_reference():
+    """systematic_misfit_variance (compiled, O(N p) per lag) against the dense
+    ``tr(S_k R K R^T)`` on white and correlated residuals, with and without the fit's
+    absorption; correlation_length against its NumPy version."""
+    from pipeline.uncertainty import correlation_length, systematic_misfit_variance
+
+    rng = np.random.default_rng(12)
+    J = _half_capsule()
+    n = J.shape[0]
+    Q = 16.0 * J @ np.linalg.inv(16.0 * J.T @ J)
+    for r in (rng.normal(size=n), _ma_field(rng, n, 25, 0.3) + 0.2 * rng.normal(size=n)):
+        assert correlation_length(r) == _correlation_length_numpy(r)
+        got = systematic_misfit_variance(r, 25, J, Q)
+        assert got == pytest.approx(_misfit_variance_numpy(r, 25, J, Q), rel=1e-9, abs=1e-15)
+        got = systematic_misfit_variance(r, 25)
+        assert got == pytest.approx(_misfit_variance_numpy(r, 25), rel=1e-9, abs=1e-15)
+    assert systematic_misfit_variance(rng.normal(size=30), 25) == 0.0  # too short
