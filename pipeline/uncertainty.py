@@ -4,6 +4,7 @@
   ``e^T C^-1 e`` of an error ``e`` (3,) against its covariance ``C`` (3, 3) and, over frames, the
   share whose error lies in the ``probability`` ellipsoid (NEES <= chi2_3 quantile) with the mean
   NEES (3 for an honest covariance). ``cathtrack validate imaging`` reports both per condition.
+* :func:`binomial_interval`: the exact (Clopper-Pearson) interval of a coverage over F frames.
 * :func:`correlation_time`: residuals of neighbouring outline points are not independent (a
   pixel's noise, or the staircase of a digitised edge, moves the edge over several crack points),
   so ``n`` points carry the information of ``n / tau`` independent ones, with ``tau = 1 + 2
@@ -53,6 +54,24 @@ def chi2_3_quantile(probability: float) -> float:
     if not 0.0 < probability < 1.0:
         raise ValueError(f"probability must be in (0, 1), got {probability}")
     return float(chi2.ppf(probability, 3))
+
+
+def binomial_interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Clopper-Pearson interval (exact, two-sided ``level``) of a proportion seen ``k`` times
+    in ``n`` trials (Clopper & Pearson 1934): the quantiles of Beta(k, n - k + 1) and Beta(k + 1,
+    n - k). Frames of one smooth sequence are not independent, so for a coverage it is the
+    least the sampling error can be."""
+    from scipy.stats import beta
+
+    k, n = int(k), int(n)
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"binomial_interval: need 0 <= k <= n and n >= 1, got k={k}, n={n}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    a = 1.0 - level
+    lo = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
 
 
 def nees(error: np.ndarray, cov: np.ndarray) -> float:
@@ -425,6 +444,7 @@ def pixel_calibration_jacobian(camera: Camera, point_world: np.ndarray) -> np.nd
 
 __all__ = [
     "CHI2_3_95",
+    "binomial_interval",
     "calibration_covariance",
     "chi2_3_quantile",
     "correlation_length",

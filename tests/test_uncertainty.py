@@ -402,3 +402,44 @@ def test_compiled_misfit_variance_matches_the_dense_reference():
         got = systematic_misfit_variance(r, 25)
         assert got == pytest.approx(_misfit_variance_numpy(r, 25), rel=1e-9, abs=1e-15)
     assert systematic_misfit_variance(rng.normal(size=30), 25) == 0.0  # too short
+
+
+def test_binomial_interval_closed_forms_and_coverage():
+    """Clopper-Pearson: all k = n seen gives the lower bound (alpha / 2)^(1 / n) (40 of 40:
+    91.2 %), none the mirror image; intervals mirror (k <-> n - k); exact, so over repeated
+    draws they hold the true proportion at least 95 % of the time (Monte Carlo at p = 0.95,
+    n = 40: the probability of every k weighted by the binomial)."""
+    from scipy.stats import binom
+
+    from pipeline.uncertainty import binomial_interval
+
+    assert binomial_interval(40, 40)[0] == pytest.approx(0.025 ** (1 / 40), rel=1e-9)
+    assert binomial_interval(40, 40) == (pytest.approx(0.9119, abs=1e-4), 1.0)
+    assert binomial_interval(0, 40)[1] == pytest.approx(1 - 0.025 ** (1 / 40), rel=1e-9)
+    lo, hi = binomial_interval(36, 40)
+    lo2, hi2 = binomial_interval(4, 40)
+    assert (lo, hi) == (pytest.approx(1 - hi2), pytest.approx(1 - lo2))
+    held = sum(
+        binom.pmf(k, 40, 0.95)
+        for k in range(41)
+        if binomial_interval(k, 40)[0] <= 0.95 <= binomial_interval(k, 40)[1]
+    )
+    assert held >= 0.95
+    with pytest.raises(ValueError, match="k=5, n=4"):
+        binomial_interval(5, 4)
+
+
+def test_validate_imaging_reports_the_coverage_interval():
+    from pipeline.validate import imaging as vi
+
+    rows = []
+    for i, e in enumerate([0.01, 0.01, 0.05]):  # NEES 1, 1, 25 against 0.01 mm per axis
+        rows.append({"frame": str(i), "estimator": "vision", "status": "ok", "reason": "",
+                     "err_x_mm": repr(e), "err_y_mm": "0.0", "err_z_mm": "0.0",
+                     "err_mm": repr(e), **{f"tip_std_{a}_mm": "0.01" for a in "xyz"}})  # fmt: skip
+    m = vi.frame_metrics(rows)
+    assert m["coverage_95"] == pytest.approx(2 / 3)
+    from pipeline.uncertainty import binomial_interval
+
+    assert m["coverage_95_interval"] == pytest.approx(binomial_interval(2, 3))
+    assert vi._coverage_cell(m) == "67 % (9-99)"

@@ -36,6 +36,7 @@ import numpy as np
 
 from pipeline.io import atomic_write_text
 from pipeline.simulate import imaging as im
+from pipeline.uncertainty import binomial_interval
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
 
@@ -220,6 +221,7 @@ def frame_metrics(rows: list[dict], visible: np.ndarray | None = None) -> dict:
     if nees:
         nees_a = np.array(nees)
         res["coverage_95"] = float(np.mean(nees_a <= CHI2_3_95))
+        res["coverage_95_interval"] = binomial_interval(int(np.sum(nees_a <= CHI2_3_95)), len(nees))
         res["nees_mean"] = float(nees_a.mean())
         res["nees_frames"] = len(nees)
     else:
@@ -488,10 +490,17 @@ def _row(name: str, r: dict) -> list[str]:
         _fmt(r["tip_max_mm"]),
         str(r["silent_over_0.5mm"]),
         str(r["silent_over_1mm"]),
-        "n/a" if r["coverage_95"] is None else f"{100 * r['coverage_95']:.0f} %",
+        "n/a" if r["coverage_95"] is None else _coverage_cell(r),
         _fmt(r["nees_mean"], 2),
         "met" if not missed else "missed: " + ", ".join(missed),
     ]
+
+
+def _coverage_cell(r: dict) -> str:
+    """The coverage with its 95 % interval (Clopper-Pearson), where the results carry one."""
+    iv = r.get("coverage_95_interval")
+    cell = f"{100 * r['coverage_95']:.0f} %"
+    return cell if iv is None else cell + f" ({100 * iv[0]:.0f}-{100 * iv[1]:.0f})"
 
 
 def rich_table(doc: dict):
@@ -518,7 +527,9 @@ def report_markdown(doc: dict) -> str:
         "Silent errors: frames reported `ok` (and not flagged) farther than 0.5 / 1 mm from "
         "the truth. " + ("Flags: no flags yet (results.csv has no `quality` column). " if flags == {"no flags yet"} else "")
         + "Coverage: share of frames whose error lies in the 95 % ellipsoid of the tip's "
-        "covariance (n/a: results.csv carries no tip covariance or standard deviation yet).",
+        "covariance, with its 95 % Clopper-Pearson interval in brackets (the frames of one "
+        "smooth sequence are not independent: the least the sampling error can be; n/a: "
+        "results.csv carries no tip covariance or standard deviation yet).",
         "",
         "| " + " | ".join(COLUMNS) + " |",
         "| " + " | ".join("---" if c in ("condition", "targets") else "---:" for c in COLUMNS) + " |",
