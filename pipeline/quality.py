@@ -65,6 +65,7 @@ def assess(
     cameras: Mapping | None = None,
     refinement_reasons: Sequence[str] = (),
     image_quality: Mapping[str, float] | None = None,
+    empty_outside: Mapping[str, tuple[int, int, int, int]] | None = None,
 ) -> Assessment:
     """The quality of one frame's final fit (see the module docstring).
 
@@ -75,6 +76,9 @@ def assess(
     the frame: at low contrast the outline found lies inside the true one (a translucent
     tube's contrast fades toward its rim), so the refined tip is biased by more than its
     noise says (validate imaging, low-contrast: 0.7-1 mm short at CNR 2.8).
+    ``empty_outside``: per camera, a box (x0, y0, x1, y1) px outside which its mask is known
+    to be empty (the ROI it was segmented in, ``segment(..., roi=)``): the mask's bounding box
+    is then read in it only.
     """
     suspect: list[str] = []
     degraded: list[str] = list(refinement_reasons)
@@ -113,7 +117,10 @@ def assess(
     if masks and cameras:
         Cs = _resample(C, _STEP_M)  # once for all cameras
         for name, mask in masks.items():
-            on, unexplained = _reprojection(Cs, catheter, cameras[name], mask, config.margin_px)
+            within = None if empty_outside is None else empty_outside.get(name)
+            on, unexplained = _reprojection(
+                Cs, catheter, cameras[name], mask, config.margin_px, within
+            )
             metrics[f"{name}_on_mask"] = on
             metrics[f"{name}_unexplained"] = unexplained
             if on < config.min_on_mask:
@@ -143,7 +150,7 @@ def reprojection(
     return _reprojection(C, catheter, camera, mask, margin_px)
 
 
-def _reprojection(C, catheter: Catheter, camera, mask: np.ndarray, margin_px: float):
+def _reprojection(C, catheter: Catheter, camera, mask: np.ndarray, margin_px: float, within=None):
     """:func:`reprojection` of the centerline already resampled at ``_STEP_M``."""
     m8 = np.ascontiguousarray(mask)
     m8 = m8.view(np.uint8) if m8.dtype == np.bool_ else (m8 != 0).view(np.uint8)
@@ -155,7 +162,7 @@ def _reprojection(C, catheter: Catheter, camera, mask: np.ndarray, margin_px: fl
     )
     on_fraction = n_on / len(C) if len(C) else float("nan")
     # the mask's bounding box, kept for the tracking box (pipeline/vision.py reads it again)
-    bx, by, bw, bh = mask_box(mask, keep=True)
+    bx, by, bw, bh = mask_box(mask, keep=True, within=within)
     if bw == 0 or bh == 0:
         return float(on_fraction) if len(C) else 0.0, 1.0
     # the body and the magnet drawn each with its own image radius (at its nearest sample):
@@ -186,7 +193,11 @@ _BOXES_KEPT = 8
 
 
 def mask_box(
-    mask: np.ndarray, *, keep: bool = False, reuse: bool = False
+    mask: np.ndarray,
+    *,
+    keep: bool = False,
+    reuse: bool = False,
+    within: tuple[int, int, int, int] | None = None,
 ) -> tuple[int, int, int, int]:
     """``cv2.boundingRect`` (x, y, w, h) px of a mask's True (nonzero) pixels; (0, 0, 0, 0)
     when it has none. Rows of whole 8-byte words are read eight pixels at a time
@@ -196,14 +207,26 @@ def mask_box(
     kept for this very array is given (once) instead of reading it again. Why: the chain
     reads a frame's masks twice, the quality's re-projection (``keep``) and then the tracking
     box of the next frame (``reuse``, pipeline/vision.py), ~0.12 ms a mask, and nothing
-    changes them in between; a kept box is taken once, so a later call reads afresh."""
+    changes them in between; a kept box is taken once, so a later call reads afresh.
+    ``within`` (x0, y0, x1, y1) px: the mask is known to be empty outside this box (the ROI
+    it was segmented in), so only the box's rows and words are read (why: a tracked frame's
+    ROI is a few percent of the image)."""
     if reuse:
         hit = _BOXES.pop(id(mask), None)
         if hit is not None and hit[0]() is mask:
             return hit[1]
     m = np.ascontiguousarray(mask)
     if m.ndim == 2 and m.itemsize == 1 and m.shape[1] % 8 == 0 and sys.byteorder == "little":
-        box = tuple(int(v) for v in mask_box_nb(m.view(np.uint8).view(np.uint64)))
+        m64 = m.view(np.uint8).view(np.uint64)
+        if within is None:
+            box = tuple(int(v) for v in mask_box_nb(m64))
+        else:
+            H, W = m.shape
+            x0, y0 = min(max(int(within[0]), 0), W), min(max(int(within[1]), 0), H)
+            x1, y1 = min(max(int(within[2]), x0), W), min(max(int(within[3]), y0), H)
+            k0, k1 = x0 // 8, (x1 + 7) // 8
+            bx, by, bw, bh = (int(v) for v in mask_box_nb(m64[y0:y1, k0:k1]))
+            box = (bx + 8 * k0, by + y0, bw, bh) if bw > 0 else (0, 0, 0, 0)
     else:
         box = tuple(int(v) for v in cv2.boundingRect(m.view(np.uint8)))
     if keep:

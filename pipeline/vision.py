@@ -176,10 +176,15 @@ class VisionChain:
         )
 
     def assess(
-        self, fit: LinkFit, sil: Silhouettes | None, refinement_reasons: Sequence[str] = ()
+        self,
+        fit: LinkFit,
+        sil: Silhouettes | None,
+        refinement_reasons: Sequence[str] = (),
+        rois: Mapping[str, tuple[int, int, int, int]] | None = None,
     ) -> Assessment:
         """The frame's quality: its final fit checked against the catheter's length, the known
-        base and, with silhouettes, every camera's mask (pipeline/quality.py)."""
+        base and, with silhouettes, every camera's mask (pipeline/quality.py). ``rois``: the
+        boxes the masks were segmented in (they are empty outside them)."""
         return assess(
             fit,
             self.catheter,
@@ -189,6 +194,7 @@ class VisionChain:
             cameras=None if self.rig is None else self.rig.cameras,
             refinement_reasons=refinement_reasons,
             image_quality=None if sil is None else sil.quality,
+            empty_outside=rois,
         )
 
     def with_tip(self, fit: LinkFit, tip_world: np.ndarray) -> LinkFit:
@@ -324,7 +330,9 @@ class VisionChain:
         if ref.reasons or ref.centerline is None:
             return None
         with timer("quality"):
-            judged = self.assess(ref.fit, sil, ())
+            # the masks are empty outside the boxes they were segmented in: quality reads
+            # their bounding boxes there only
+            judged = self.assess(ref.fit, sil, (), rois=tr.boxes)
         if judged.quality != "ok":
             return None  # the full chain judges this frame
         self.log_images(frame, sil, log)

@@ -192,3 +192,20 @@ def test_unexplained_counts_match_numpy():
         tube = (rng.random((h, w)) < rng.random()).astype(np.uint8)
         box = m8[y0 : y0 + h, x0 : x0 + w] != 0
         assert unexplained_nb(m8, tube, x0, y0) == (int(box.sum()), int((box & (tube == 0)).sum()))
+
+
+def test_mask_box_within_a_box_the_mask_is_empty_outside():
+    """``within``: the box of a mask that is empty outside a given box (its segmentation
+    ROI), read in that box only, equals the whole mask's; boxes at the image's edges, not on
+    whole words, and an empty ROI."""
+    from pipeline.quality import mask_box
+
+    rng = np.random.default_rng(7)
+    H, W = 120, 160
+    for _ in range(60):
+        x0, x1 = np.sort(rng.integers(0, W + 1, 2))
+        y0, y1 = np.sort(rng.integers(0, H + 1, 2))
+        m = np.zeros((H, W), bool)
+        m[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < rng.random() * 0.1
+        box = (int(x0), int(y0), int(x1), int(y1))
+        assert mask_box(m, within=box) == mask_box(m), box
