@@ -577,6 +577,8 @@ def test_two_ctrl_c_50_ms_apart_leave_a_partial_run_and_no_traceback(recording, 
 
 
 def test_two_runs_into_one_folder_at_once_one_runs_the_other_is_refused(recording, config_file, tmp_path):  # fmt: skip
+    import signal
+
     from pipeline.config import Config
     from pipeline.logger.reader import iter_decoded as decoded
     from pipeline.runfolder import run_is_complete
@@ -584,8 +586,13 @@ def test_two_runs_into_one_folder_at_once_one_runs_the_other_is_refused(recordin
     out = tmp_path / "run"
     first = _start_run(recording, out, config_file)
     _wait_for(out / "run.mcap.part", 1, first)  # the first holds the folder's lock
-    second = _start_run(recording, out, config_file)
-    _o, err2 = second.communicate(timeout=300)
+    # stopped while the second starts: a 5-frame run can end before the second is up
+    first.send_signal(signal.SIGSTOP)
+    try:
+        second = _start_run(recording, out, config_file)
+        _o, err2 = second.communicate(timeout=300)
+    finally:
+        first.send_signal(signal.SIGCONT)
     _o, err1 = first.communicate(timeout=300)
     assert second.returncode == 2, err2
     assert f"in use by another cathtrack run (pid {first.pid} on" in " ".join(err2.split())
