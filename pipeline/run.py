@@ -90,10 +90,12 @@ def run_recording(
             try:
                 log_run_start(logger, rec, config, recording_path, t0)  # /log's first line too
                 notes = background_notes(rec, chain, logger)
+                _preload(PASS2_MODULES)
                 with _progress(rec, progress, "vision") as advance:
                     frames = _prefetched(rec)
+                    outputs = _vision_pass(chain, frames, logger, n_threads)
                     try:
-                        for item, calls in _vision_pass(chain, frames, logger, n_threads):
+                        for item, calls in outputs:
                             # A signal waits for the frame's end: a frame is logged whole or not
                             # at all, and an exception raised by the handler inside a compiled
                             # kernel would come out as numba's SystemError instead.
@@ -109,6 +111,7 @@ def run_recording(
                                     end_frame(v.t_ns)
                             advance()
                     finally:
+                        outputs.close()  # waits for the frames in the workers (see there)
                         frames.close()  # stops and joins the reader thread (orderly exit)
                 seq = estimate_sequence(rec, vision, config, logger=logger)
                 seq.notes[:0] = notes
@@ -406,6 +409,37 @@ class FrameLog:
     def replay(self, logger: Logger) -> None:
         for name, args, kwargs in self.calls:
             getattr(logger, name)(*args, **kwargs)
+
+
+# What pass 2 and the report import on first use (~1 s CPU in a new process: scipy.stats for
+# the EKF's gate, scipy.optimize for the identification, matplotlib for the plots).
+PASS2_MODULES = (
+    "scipy.optimize",
+    "scipy.stats",
+    "matplotlib.figure",
+    "matplotlib.backends.backend_agg",
+)
+
+
+def _preload(modules: Sequence[str]) -> None:
+    """Import ``modules`` on a daemon thread while the vision pass runs, instead of on the
+    serial path after it (an import is a module's code run once; a later import waits for it
+    on the import lock, then finds it done). A failure is left for the real import to raise."""
+    import importlib
+    import sys
+
+    todo = [m for m in modules if m not in sys.modules]
+    if not todo:
+        return
+
+    def load() -> None:
+        for m in todo:
+            try:
+                importlib.import_module(m)
+            except Exception:
+                pass
+
+    threading.Thread(target=load, name="cathtrack-preload", daemon=True).start()
 
 
 def _first_t_ns(rec) -> int:
