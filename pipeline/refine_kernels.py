@@ -158,6 +158,14 @@ def rim_world_nb(x, u0, e1, e2, r_scaled, length, cos_phi, sin_phi, steps):
 
 @njit(cache=True, nogil=True)
 def camera_rows_nb(P, uv, hull_idx, Juv, a_img, gate, n_rim):
+    """:func:`camera_rows_pos_nb` with the kept points' order along the outline (their
+    positions' stable argsort) in place of the positions."""
+    d, nrm, Jn, pos, pk, keep_gate = camera_rows_pos_nb(P, uv, hull_idx, Juv, a_img, gate, n_rim)
+    return d, nrm, Jn, np.argsort(pos, kind="mergesort"), pk, keep_gate
+
+
+@njit(cache=True, nogil=True)
+def camera_rows_pos_nb(P, uv, hull_idx, Juv, a_img, gate, n_rim):
     """One camera's Gauss-Newton rows of the tip refinement (pipeline/tip.py).
 
     ``uv`` (2 n_rim, 2): the rim's pixels, ``hull_idx``: their convex hull's vertices (any
@@ -168,7 +176,7 @@ def camera_rows_nb(P, uv, hull_idx, Juv, a_img, gate, n_rim):
     axis shorter than half the cap's image), where the body's outline joins. Returns, for the
     kept points: residuals d, nearest hull edge, position on it s, outward unit normals,
     Jacobian rows ``-n . ((1 - s) da/dx + s db/dx)`` (N, 5) of the edge's ends a, b, their
-    order along the outline (edge + s, stable), the kept points, then ``keep_gate``."""
+    positions along the outline (edge + s), the kept points, then ``keep_gate``."""
     H = hull_idx.shape[0]
     cx0, cy0 = 0.0, 0.0
     for k in range(H):
@@ -230,8 +238,7 @@ def camera_rows_nb(P, uv, hull_idx, Juv, a_img, gate, n_rim):
             dq1 = w0 * Juv[ia, 1, k] + w1 * Juv[ib, 1, k]
             Jn[q, k] = -(nx * dq0 + ny * dq1)
         q += 1
-    along_outline = np.argsort(pos, kind="mergesort")
-    return d, nrm, Jn, along_outline, pk, keep_gate
+    return d, nrm, Jn, pos, pk, keep_gate
 
 
 @njit(cache=True, nogil=True)

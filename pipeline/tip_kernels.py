@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from calibration.camera import _project_nb
-from pipeline.refine_kernels import camera_rows_nb, rim_world_nb
+from pipeline.refine_kernels import camera_rows_pos_nb, rim_world_nb
 from pipeline.uncertainty import _correlation_time_nb
 
 
@@ -146,6 +146,7 @@ def tip_gauss_newton_nb(
     Jn_buf = np.empty((N, 5))
     nrm_buf = np.empty((N, 2))
     along_buf = np.empty(N, np.int64)
+    pos_buf = np.empty(N)
     Pk_buf = np.empty((N, 2))
     cnt = np.zeros(C, np.int64)
     weight = np.ones(C)
@@ -178,7 +179,10 @@ def tip_gauss_newton_nb(
                     P[q, 0], P[q, 1] = pts_all[i, 0], pts_all[i, 1]
                     idx[q] = i
                     q += 1
-            d, nrm, Jn, along, P_kept, keep_gate = camera_rows_nb(
+            # the points' positions along the outline; their order (an argsort) only where
+            # it is used: the reweighting below and the last iteration's output (why: it was
+            # sorted every camera and iteration)
+            d, nrm, Jn, pos, P_kept, keep_gate = camera_rows_pos_nb(
                 P, uv, hidx, Juv, a_img, gate, n_rim
             )
             if d.size < min_points:
@@ -192,12 +196,12 @@ def tip_gauss_newton_nb(
             d_buf[o0 : o0 + m] = d
             Jn_buf[o0 : o0 + m] = Jn
             nrm_buf[o0 : o0 + m] = nrm
-            along_buf[o0 : o0 + m] = along
+            pos_buf[o0 : o0 + m] = pos
             Pk_buf[o0 : o0 + m] = P_kept
             if reweight and g == n_gates - 1 and at_gate < 2:
                 # at the last gate the points are the magnet's: each camera weighed by its own
                 # misfit (iteratively reweighted least squares)
-                weight[c] = 1.0 / _point_variance_nb(d[along])
+                weight[c] = 1.0 / _point_variance_nb(d[np.argsort(pos, kind="mergesort")])
             sw = np.sqrt(weight[c])
             # normal equations of the rows sw J D (tilt columns scaled to metres at the
             # magnet's length) and residuals sw d
@@ -232,6 +236,9 @@ def tip_gauss_newton_nb(
         # then the next, narrower one rejects the body's and the phantom's outline
         elif step_m < gate_settle_m or at_gate >= 4:
             g, at_gate = g + 1, 0
+    for c in range(C):  # the last iteration's points in their order along the outline
+        o0 = pts_off[c]
+        along_buf[o0 : o0 + cnt[c]] = np.argsort(pos_buf[o0 : o0 + cnt[c]], kind="mergesort")
     bad = (-1, 0, 0.0)
     return 0, x, it, converged, cnt, d_buf, Jn_buf, nrm_buf, along_buf, Pk_buf, bad
 
