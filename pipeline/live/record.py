@@ -13,7 +13,8 @@ same; a re-run skips only the model-based estimators there). So
 
 Writing runs on its own thread, at a lower priority (``nice``, +10: the chain comes first),
 behind a bounded queue (``max_queued`` pairs): a disk or a core that cannot keep up loses
-recorded pairs (counted in ``dropped``), never tracking time. Raw
+recorded pairs (counted in ``dropped``), never tracking time. A live session runs that writer
+in a child process (:class:`ProcessRecorder`): foxglove-sdk holds the GIL while it compresses. Raw
 1936x1216 images are 4.7 MB a pair; chunks are LZ4-compressed by default (zstd is smaller and
 slower, ``none`` the cheapest in CPU). The file is written as ``<name>.part`` and renamed when
 closed, so a file named ``session.mcap`` is complete.
@@ -69,6 +70,8 @@ class SessionRecorder:
     ``submit(frame)`` never blocks: when ``max_queued`` frames wait, the new one is dropped
     and counted. ``close()`` writes what is queued, then ``frames.csv``, and renames the file.
     """
+
+    in_process = True  # its CPU is this process's (live_summary.json)
 
     def __init__(
         self,
@@ -242,4 +245,183 @@ class SessionRecorder:
             raise self._error
 
 
-__all__ = ["COMPRESSIONS", "SessionRecorder"]
+class ProcessRecorder:
+    """:class:`SessionRecorder` in a child process, with the same interface.
+
+    Why: foxglove-sdk's ``log`` holds the GIL while it serialises and compresses a message
+    (pyo3, no ``allow_threads``): an lz4 pair is ~3-7 ms of CPU under the GIL, so a recorder
+    thread stalled the chain that often, and at its lower priority it could be preempted while
+    holding it. In a child the recorder has its own interpreter (and the second core); this
+    process writes the raw image buffers to a pipe from a feeder thread (``os.write`` releases
+    the GIL; no pickling of the images). ``submit`` never blocks: at ``max_queued`` pairs
+    waiting for the pipe the new one is dropped and counted. The child is a plain interpreter
+    (``python -c``, not multiprocessing's spawn, which re-runs the caller's main script), in its
+    own session with SIGINT / SIGTERM ignored (the session closes it); if this process dies,
+    its pipe ends and the child closes the file, so that ``session.mcap`` stays readable.
+    """
+
+    in_process = False  # its CPU is the child's, not this process's (live_summary.json)
+
+    def __init__(self, path: str | os.PathLike, *, max_queued: int = 8, **kwargs) -> None:
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
+
+        self.path = Path(path)
+        self.written = 0
+        self.dropped = 0
+        self.cpu_s = 0.0
+        self._closed = False
+        self._error: BaseException | None = None
+        to_child, from_parent = os.pipe()[::-1]
+        to_parent, from_child = os.pipe()[::-1]
+        code = (
+            "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+            f"from pipeline.live.record import _record_child; _record_child({from_parent}, "
+            f"{to_parent})"
+        )
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", code],
+                pass_fds=(from_parent, to_parent),
+                start_new_session=True,
+            )
+        finally:
+            os.close(from_parent)
+            os.close(to_parent)
+        self._tx = Connection(to_child, readable=False)
+        self._rx = Connection(from_child, writable=False)
+        self._tx.send((str(self.path), kwargs))
+        kind, payload = self._reply(timeout=120.0)
+        if kind != "ready":
+            self._tx.close()
+            self._proc.wait(10.0)
+            raise payload
+        self._items: queue.Queue = queue.Queue(maxsize=max_queued)
+        self._feeder = threading.Thread(target=self._feed, daemon=True, name="cathtrack-record-tx")
+        self._feeder.start()
+
+    def _reply(self, timeout: float):
+        """The child's next message: ("ready", None), ("done", counts) or ("error", exc)."""
+        deadline = time.monotonic() + timeout
+        while not self._rx.poll(0.5):
+            if self._proc.poll() is not None:
+                code = self._proc.returncode
+                return "error", RuntimeError(f"the recorder process ended (exit code {code})")
+            if time.monotonic() > deadline:
+                return "error", RuntimeError("the recorder process does not answer")
+        try:
+            return self._rx.recv()
+        except EOFError:
+            return "error", RuntimeError("the recorder process ended without its counts")
+
+    def submit(self, frame: Frame, field_valid: bool, field_age_ns: int | None) -> bool:
+        """Queue a frame for the child; False (and counted) when ``max_queued`` are waiting."""
+        if self._closed or self._error is not None:
+            return False
+        try:
+            self._items.put_nowait((frame, field_valid, field_age_ns))
+            return True
+        except queue.Full:
+            self.dropped += 1
+            return False
+
+    def _feed(self) -> None:
+        """The feeder thread: a small pickled header, then each image's buffer as it is."""
+        while True:
+            item = self._items.get()
+            if item is None:
+                return
+            fr, valid, age = item
+            try:
+                images = {c: np.ascontiguousarray(im) for c, im in fr.images.items()}
+                head = {c: (im.dtype.str, im.shape) for c, im in images.items()}
+                field_T = np.asarray(fr.field_world_T, dtype=np.float64)
+                self._tx.send((int(fr.index), int(fr.t_ns), dict(fr.extra), field_T, valid, age, head))  # fmt: skip
+                for im in images.values():
+                    self._tx.send_bytes(memoryview(im).cast("B"))
+            except OSError as e:  # the child is gone: its error comes with close()
+                self._error = e
+                return
+
+    def close(self) -> None:
+        """Let the child write what it holds, then ``frames.csv``; close and rename. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._items.put(None)
+        self._feeder.join(60.0)
+        try:
+            if self._error is None:
+                self._tx.send(None)
+        except OSError as e:
+            self._error = e
+        kind, payload = self._reply(timeout=300.0)
+        self._tx.close()
+        self._rx.close()
+        try:
+            self._proc.wait(30.0)
+        except Exception:
+            self._proc.kill()
+        if kind == "error":
+            raise payload
+        if self._error is not None:
+            raise RuntimeError(f"the recorder process' pipe failed: {self._error}")
+        self.written = payload["written"]
+        self.dropped += payload["dropped"]
+        self.cpu_s = payload["cpu_s"]
+
+
+def _record_child(read_fd: int, write_fd: int) -> None:
+    """The recorder process: a SessionRecorder fed from the pipe until None or the pipe ends
+    (the parent died: the file is closed all the same); its counts or its error sent back."""
+    import resource
+    from multiprocessing.connection import Connection
+
+    rx, tx = Connection(read_fd, writable=False), Connection(write_fd, readable=False)
+    path, kwargs = rx.recv()
+    try:
+        rec = SessionRecorder(path, **kwargs)
+    except BaseException as e:
+        tx.send(("error", e))
+        return
+    r0 = resource.getrusage(resource.RUSAGE_SELF)  # the CPU from here on: not the imports
+    tx.send(("ready", None))
+    error: BaseException | None = None
+    try:
+        while True:
+            try:
+                item = rx.recv()
+            except EOFError:
+                break  # the parent is gone: close the file, readable
+            if item is None:
+                break
+            index, t_ns, extra, field_T, valid, age, head = item
+            images = {}
+            for cam, (dtype, shape) in head.items():
+                images[cam] = np.frombuffer(rx.recv_bytes(), dtype=np.dtype(dtype)).reshape(shape)
+            fr = Frame(index=index, t_ns=t_ns, images=images, field_world_T=field_T, extra=extra)
+            # blocking: the parent's queue is the bounded one (it drops), this one only hands
+            # the pair to the writer thread
+            rec._queue.put((fr, valid, age))
+    except BaseException as e:
+        error = e
+    finally:
+        try:
+            rec.close()
+        except BaseException as e:
+            error = error or e
+    if error is not None:
+        tx.send(("error", error))
+        return
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = r.ru_utime + r.ru_stime - r0.ru_utime - r0.ru_stime
+    counts = {"written": rec.written, "dropped": rec.dropped, "cpu_s": cpu_s}
+    try:
+        tx.send(("done", counts))
+    except OSError:
+        pass
+
+
+__all__ = ["COMPRESSIONS", "ProcessRecorder", "SessionRecorder"]

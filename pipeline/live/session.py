@@ -41,7 +41,7 @@ from pipeline.live.field_input import FieldReceiver, nan_field
 from pipeline.live.memory import keep_freed_memory
 from pipeline.live.pairing import Pair, Pairer
 from pipeline.live.publish import LiveView, TipPublisher, tip_message
-from pipeline.live.record import COMPRESSIONS, SessionRecorder
+from pipeline.live.record import COMPRESSIONS, ProcessRecorder, SessionRecorder
 from pipeline.live.sources import Source
 from pipeline.logger import NullLogger
 from pipeline.segmentation import BackgroundModel
@@ -75,6 +75,11 @@ class LiveConfig(BaseModel):
     record: bool = Field(True, description="write the raw inputs to session.mcap")
     record_compression: str = Field("lz4", description=f"one of {sorted(COMPRESSIONS)}")
     record_queue: int = Field(8, ge=1, description="pairs waiting for the recorder; new dropped")
+    record_process: bool = Field(
+        True,
+        description="write session.mcap from a child process (foxglove holds the GIL while it "
+        "compresses: a recorder thread stalled the chain ~3-7 ms a pair)",
+    )
     keep_freed_memory: bool = Field(
         True,
         description="glibc: keep freed memory for reuse (fresh pages cost faults; live/memory.py)",
@@ -331,7 +336,7 @@ def run_session(
                 image_every=live.ws_image_every,
             )
         if live.record:
-            recorder = SessionRecorder(
+            recorder = (ProcessRecorder if live.record_process else SessionRecorder)(
                 out / RECORDING_NAME,
                 name=setup.name,
                 rig=setup.rig,
@@ -439,8 +444,9 @@ def _process_cpu_s() -> float:
 def _cpu_per_pair(counts, recorder, view, process_cpu_s: float) -> dict:
     """Mean CPU ms per pair of each stage (CPU_STAGES): the acquisition thread's per acquired
     pair, the main thread's per processed pair, the recorder's per recorded pair, the view's
-    thread per pair shown; ``total`` is the process per acquired pair, ``other`` what no stage
-    accounts for (foxglove's and ZeroMQ's threads, the interpreter)."""
+    thread per pair shown; ``total`` is the process per acquired pair (a recorder process'
+    CPU is in ``record`` only), ``other`` what no stage accounts for (foxglove's and ZeroMQ's
+    threads, the pickling of pairs for a recorder process, the interpreter)."""
 
     def per(total_s: float, n: int) -> float | None:
         return 1e3 * total_s / n if n else None
@@ -448,6 +454,8 @@ def _cpu_per_pair(counts, recorder, view, process_cpu_s: float) -> dict:
     cpu = dict(counts.cpu_s)
     if recorder is not None:
         cpu["record"] = recorder.cpu_s
+    # a recorder process' CPU is its own, not part of this process' total
+    child_cpu = cpu["record"] if recorder is not None and not recorder.in_process else 0.0
     view_cpu = 0.0 if view is None else view.cpu_s
     out = {
         "source": per(cpu["source"], counts.acquired),
@@ -459,7 +467,7 @@ def _cpu_per_pair(counts, recorder, view, process_cpu_s: float) -> dict:
         "record": per(cpu["record"], recorder.written if recorder is not None else 0),
         "total": per(process_cpu_s, counts.acquired),
     }
-    accounted = sum(cpu.values()) + view_cpu
+    accounted = sum(cpu.values()) + view_cpu - child_cpu
     out["other"] = per(max(0.0, process_cpu_s - accounted), counts.acquired)
     return out
 
