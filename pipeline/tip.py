@@ -640,27 +640,17 @@ _NOISE_WINDOW = 25
 
 
 def _similarity_part(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """:func:`_similarity_part_numpy` compiled (pipeline/tip_kernels.py)."""
+    """The least-squares part of the residuals r (N,) px that a small shift b and turn a of
+    the image about the points' centroid c explain: a point p moves by b + a perp(p - c), its
+    residual by n . that. (No scale: it would take a dilation, i.e. the body's outline taken
+    for the magnet's, for a disagreement.) Only a shift where the normals do not turn round
+    the outline (points on one straight edge, whose distances a turn would reproduce).
+    Compiled (pipeline/tip_kernels.py; the NumPy version is kept in tests/test_tip.py)."""
     return similarity_part_nb(
         np.ascontiguousarray(pts, dtype=np.float64),
         np.ascontiguousarray(nrm, dtype=np.float64),
         np.ascontiguousarray(r, dtype=np.float64),
     )
-
-
-def _similarity_part_numpy(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """The least-squares part of the residuals r (N,) px that a small shift b and turn a of
-    the image about the points' centroid c explain: a point p moves by b + a perp(p - c), its
-    residual by n . that. (No scale: it would take a dilation, i.e. the body's outline taken
-    for the magnet's, for a disagreement.) Only a shift where the normals do not turn round
-    the outline (points on one straight edge, whose distances a turn would reproduce)."""
-    w = np.linalg.eigvalsh(nrm.T @ nrm / max(len(nrm), 1))
-    if w[0] < 0.1:
-        return nrm @ np.linalg.lstsq(nrm, r, rcond=None)[0]
-    q = pts - pts.mean(axis=0)
-    turn = nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1]
-    A = np.column_stack([nrm[:, 0], nrm[:, 1], turn])
-    return A @ np.linalg.lstsq(A, r, rcond=None)[0]
 
 
 def _point_variance(r_ordered: np.ndarray) -> float:

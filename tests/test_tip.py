@@ -436,7 +436,7 @@ def test_pseudo_angle_orders_as_atan2():
 def test_compiled_similarity_part_matches_numpy():
     """The views' similarity fit compiled (pipeline/tip_kernels.py) against the NumPy version:
     points round an outline (shift and turn) and on one straight edge (shift only)."""
-    from pipeline.tip import _similarity_part, _similarity_part_numpy
+    from pipeline.tip import _similarity_part
 
     rng = np.random.default_rng(5)
     a = np.linspace(0.0, 2.0 * np.pi, 200, endpoint=False)
@@ -447,3 +447,14 @@ def test_compiled_similarity_part_matches_numpy():
         np.testing.assert_allclose(
             _similarity_part(pts, nrm, r), _similarity_part_numpy(pts, nrm, r), rtol=0, atol=1e-12
         )
+
+
+def _similarity_part_numpy(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The NumPy version of pipeline/tip.py ``_similarity_part`` (before it was compiled)."""
+    w = np.linalg.eigvalsh(nrm.T @ nrm / max(len(nrm), 1))
+    if w[0] < 0.1:
+        return nrm @ np.linalg.lstsq(nrm, r, rcond=None)[0]
+    q = pts - pts.mean(axis=0)
+    turn = nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1]
+    A = np.column_stack([nrm[:, 0], nrm[:, 1], turn])
+    return A @ np.linalg.lstsq(A, r, rcond=None)[0]
