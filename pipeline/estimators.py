@@ -20,6 +20,7 @@ not import the vision stages: the run hands it fitted ``LinkFit`` objects.
 from __future__ import annotations
 
 import bisect
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Protocol
@@ -469,8 +470,10 @@ def build_estimators(
         out.append(PrbmEstimator("prbm_identified", model, g, T, delay_s=d_s))
     if "prbm_cubic" in wanted and cubic_model is not None:
         out.append(PrbmEstimator("prbm_cubic", cubic_model, g, T, delay_s=delay_s(cubic, rec)))
+    # Each estimator its own copy of the identified model: the model's solver writes into its
+    # own scratch arrays, and pass 2 steps the estimators on threads (pipeline/run.py).
     if "luenberger" in wanted:
-        obs = LuenbergerObserver(model, g, T, gain=o.luenberger_gain)
+        obs = LuenbergerObserver(copy.deepcopy(model), g, T, gain=o.luenberger_gain)
         out.append(ObserverEstimator("luenberger", obs, cat, T, delay_s=d_s, angles=angles))
     if "ekf" in wanted:
         delay_frames = round(d_s * rec.frame_rate_hz)
@@ -495,7 +498,7 @@ def build_estimators(
             info["ekf_measurement_std_rad"] = sigma
             info["ekf_tip_std_m"] = tip_std
         ekf = ExtendedKalmanFilter(
-            model,
+            copy.deepcopy(model),
             g,
             T,
             process_std_rad=o.ekf_process_std_rad,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.carving import default_threads
 from pipeline.config import Config
 from pipeline.estimators import build_estimators, smoothed_fits
 from pipeline.interrupts import Interrupts
@@ -188,11 +189,18 @@ def vision_frames(
 
 
 def estimate_sequence(
-    rec, vision: Sequence[VisionOutput], config: Config, *, logger: Logger | None = None
+    rec,
+    vision: Sequence[VisionOutput],
+    config: Config,
+    *,
+    logger: Logger | None = None,
+    threads: int | None = None,
 ) -> SequenceResult:
     """Pass 2, the stateful stages in frame order: smoothing, identification, PRBM, observers.
 
-    ``rec`` is the opened recording (its catheter, base pose and frame rate).
+    ``rec`` is the opened recording (its catheter, base pose and frame rate). ``threads``
+    (default ``[run] threads``, 0 = the cores): the estimators side by side, each over every
+    frame in order on one thread (:func:`_step_estimators`); the same results.
     """
     log = logger or NullLogger()
     t0 = vision[0].t_ns if vision else 0
@@ -213,9 +221,14 @@ def estimate_sequence(
     else:  # frames without a field take no part in identification
         known = [f if ok else None for f, ok in zip(fits, has_field, strict=True)]
         estimators = build_estimators(rec, model_in, known, config, log=note, info=learnt)
+    inputs = [_estimator_input(v, m, fit) for v, m, fit in zip(vision, model_in, fits, strict=True)]
+    n = config.run.threads if threads is None else int(threads)
+    steps = _step_estimators(estimators, inputs, n or default_threads())
     results = [
-        _estimate_frame(v, m, fit, estimators, note)
-        for v, m, fit in zip(vision, model_in, fits, strict=True)
+        _estimate_frame(
+            v, fit, [(e.name, s[f]) for e, s in zip(estimators, steps, strict=True)], note
+        )
+        for f, (v, fit) in enumerate(zip(vision, fits, strict=True))
     ]
     noise = {k: learnt[k] for k in ("ekf_measurement_std_rad", "ekf_tip_std_m") if k in learnt}
     return SequenceResult(results, learnt.get("identification"), noise, notes)
@@ -226,8 +239,7 @@ def vision_sequence(rec, vision: Sequence[VisionOutput], config: Config) -> Sequ
     moving_average``) of a partial run, and of its replay."""
     fits = smoothed_fits(vision, config, rec.T_world_base)
     results = [
-        _estimate_frame(v, _model_input(v), fit, [], lambda _m: None)
-        for v, fit in zip(vision, fits, strict=True)
+        _estimate_frame(v, fit, [], lambda _m: None) for v, fit in zip(vision, fits, strict=True)
     ]
     return SequenceResult(results)
 
@@ -249,11 +261,63 @@ def _model_input(v: VisionOutput) -> VisionOutput:
     return replace(v, field_world_T=np.full(3, np.nan), gradient_force_world_N=None)
 
 
-def _estimate_frame(
-    v: VisionOutput, model_in: VisionOutput, fit: LinkFit | None, estimators, note
-) -> FrameResult:
-    """Every estimator's tip for one frame; one estimator failing does not stop the run. A
-    suspect frame's vision is withheld from the estimators (the observers reject it)."""
+def _estimator_input(v: VisionOutput, model_in: VisionOutput, fit: LinkFit | None):
+    """What the estimators step on for a frame: (its model input, its fit). A suspect frame's
+    vision is withheld from them (the observers reject it)."""
+    if v.quality == "suspect":
+        return replace(model_in, tip_refined_world=None), None
+    return model_in, fit
+
+
+def _step_estimators(estimators: Sequence, inputs: Sequence[tuple], threads: int) -> list:
+    """Per estimator, per frame: ``(tip, joints, covariance or None)``, None (no estimate) or
+    the ValueError it raised (one estimator failing does not stop the run).
+
+    Each estimator steps through the frames in order, as it must (warm starts, observer
+    states); they share nothing (each has its own model, pipeline/estimators.py), so
+    ``threads`` run them side by side: the PRBMs' solves are nogil kernels. The EKF, the
+    longest, goes first. An interrupt stops every estimator at its next frame.
+    """
+
+    stop = threading.Event()
+
+    def run(est) -> list:
+        out: list = []
+        for model_in, fit in inputs:
+            if stop.is_set():
+                break
+            try:
+                tip = est.step(model_in, fit)
+            except ValueError as e:
+                out.append(e)
+                continue
+            if tip is None:
+                out.append(None)
+                continue
+            out.append((tip, est.last.joints_world, getattr(est.last, "tip_covariance_m2", None)))
+        return out
+
+    if threads <= 1 or len(estimators) <= 1:
+        return [run(e) for e in estimators]
+    from concurrent.futures import ThreadPoolExecutor
+
+    order = sorted(
+        range(len(estimators)), key=lambda i: estimators[i].name not in ("ekf", "luenberger")
+    )
+    pool = ThreadPoolExecutor(
+        min(threads, len(estimators)), thread_name_prefix="cathtrack-estimators"
+    )
+    try:
+        futures = {i: pool.submit(run, estimators[i]) for i in order}
+        return [futures[i].result() for i in range(len(estimators))]
+    finally:
+        stop.set()  # a no-op once they are done
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _estimate_frame(v: VisionOutput, fit: LinkFit | None, steps, note) -> FrameResult:
+    """A frame's tips: vision's, and each estimator's step ``(name, outcome)`` of
+    :func:`_step_estimators` (its error a note)."""
     tips: dict[str, np.ndarray] = {}
     joints: dict[str, np.ndarray] = {}
     covs: dict[str, np.ndarray] = {}
@@ -261,20 +325,13 @@ def _estimate_frame(
         tips["vision"] = fit.tip_world
         if v.tip_cov_world_m2 is not None:
             covs["vision"] = v.tip_cov_world_m2
-    if v.quality == "suspect":
-        fit, model_in = None, replace(model_in, tip_refined_world=None)
-    for est in estimators:
-        try:
-            tip = est.step(model_in, fit)
-        except ValueError as e:
-            note(f"frame {v.index}: {est.name}: {e}")
-            continue
-        if tip is not None:
-            tips[est.name] = tip
-            joints[est.name] = est.last.joints_world
-            cov = getattr(est.last, "tip_covariance_m2", None)
+    for name, outcome in steps:
+        if isinstance(outcome, ValueError):
+            note(f"frame {v.index}: {name}: {outcome}")
+        elif outcome is not None:
+            tips[name], joints[name], cov = outcome
             if cov is not None:
-                covs[est.name] = cov
+                covs[name] = cov
     if "bigmag_tracker" in v.references:
         tips["bigmag_tracker"] = np.asarray(v.references["bigmag_tracker"])[-1]
     return FrameResult(
@@ -310,8 +367,6 @@ def vision_threads(config: Config, threads: int | None = None) -> int:
     if n < 0:
         raise ValueError(f"threads must be >= 0 (0 = all cores), got {n}")
     if n == 0:
-        from pipeline.carving import default_threads
-
         n = default_threads()
     return 1 if config.tracking.warm_start else max(1, n)
 
