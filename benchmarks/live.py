@@ -21,6 +21,11 @@ same with frame-to-frame tracking (``[tracking] warm_start``: segmentation in th
 silhouettes' boxes, refinement from the last shape, no carving or cloud fit), or with the config
 ``--roi-config C.toml``. The sessions run the tracking chain, as ``cathtrack live`` does.
 
+``model_*_latency_ms_<rate>fps`` / ``model_drop_fraction_<rate>fps``: the replay modelled on the
+tracking chain's per-pair CPU times (each pair on a core of its own, the session's queue of 2):
+what an idle machine would give, next to the sessions' wall-clock figures, which on a shared
+machine include waiting for a core (the load average is printed with them).
+
 Targets (issue 15): no drops at 30 fps; at 60 fps p99 latency <= 20 ms and drops <= 1 %.
 
 Example: .venv/bin/python benchmarks/live.py --seconds 4 --json
@@ -33,6 +38,7 @@ import json
 import os
 import tempfile
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -46,18 +52,50 @@ from pipeline.vision import VisionChain
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def chain_ms(chain, frames, repeats: int) -> tuple[float, float]:
+def chain_ms(
+    chain, frames, repeats: int, per_frame: list | None = None, full: list | None = None
+) -> tuple[float, float]:
     """Median wall and CPU (this thread) ms of ``chain.process`` over the decoded frames, after
-    one untimed warm-up. On a shared machine the wall time includes waiting for a core."""
-    chain.process(frames[0], NullLogger())
+    two untimed warm-up frames, the passes forwards and backwards as the sessions replay them.
+    On a shared machine the wall time includes waiting for a core. ``per_frame`` receives
+    every frame's CPU ms, ``full`` whether it ran the full chain (not tracked)."""
+    for fr in frames[:2]:  # the first frame runs the full chain, the second fills the caches
+        chain.process(fr, NullLogger())
     wall, cpu = [], []
-    for _ in range(repeats):
-        for fr in frames:
+    for k in range(repeats):
+        for fr in frames if k % 2 == 0 else frames[::-1]:
             t0, c0 = time.perf_counter(), time.thread_time()
-            chain.process(fr, NullLogger())
+            v = chain.process(fr, NullLogger())
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
+            if full is not None:
+                full.append("warm_start" not in v.metrics)
+    if per_frame is not None:
+        per_frame.extend(1e3 * c for c in cpu)
     return float(1e3 * np.median(wall)), float(1e3 * np.median(cpu))
+
+
+def modelled_latency_ms(cpu_ms, rate_hz: float, queue_size: int = 2) -> tuple[float, float, float]:
+    """(p50, p99, drop fraction) of a replay at ``rate_hz`` if every pair took its measured CPU
+    time on a core of its own: pairs every 1/rate, one chain, the session's drop-oldest queue.
+    What an idle machine would give (wall latency on a shared one includes waiting for a
+    core); the sessions below measure the real thing."""
+    period, n = 1e3 / rate_hz, len(cpu_ms)
+    arrivals = np.arange(n) * period
+    t_free, waiting, lat, dropped, i = 0.0, deque(), [], 0, 0
+    while i < n or waiting:
+        if not waiting and arrivals[i] > t_free:
+            t_free = arrivals[i]  # idle until the next pair
+        while i < n and arrivals[i] <= t_free:
+            waiting.append(i)
+            i += 1
+            if len(waiting) > queue_size:
+                waiting.popleft()
+                dropped += 1
+        m = waiting.popleft()
+        t_free = max(t_free, arrivals[m]) + cpu_ms[m]
+        lat.append(t_free - arrivals[m])
+    return float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), dropped / n
 
 
 def session_at(
@@ -125,7 +163,9 @@ def main() -> None:
     if args.roi_config is None:
         roi_config.tracking.warm_start = True
     roi_chain = VisionChain.from_recording(src.rec, roi_config)
-    roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats)
+    roi_per_frame: list[float] = []
+    roi_full: list[bool] = []
+    roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats, roi_per_frame, roi_full)
     chain = roi_chain  # the sessions run the live chain
     print(f"{args.recording.name}: {len(frames)} decoded {w}x{h} pairs")
     print(
@@ -138,6 +178,19 @@ def main() -> None:
     res: dict = {"image_w": int(w), "image_h": int(h), "chain_ms_full": full_ms}
     res.update({"chain_ms_roi": roi_ms, "chain_cpu_ms_full": full_cpu, "chain_cpu_ms_roi": roi_cpu})
     res["load_average"] = float(load) if load != "?" else None
+    res["chain_cpu_ms_roi_p99"] = float(np.percentile(roi_per_frame, 99))
+    res["chain_roi_full_frames"] = int(sum(roi_full))  # of len(roi_full) tracked-chain calls
+    for rate in (30, 60):
+        p50, p99, drop = modelled_latency_ms(roi_per_frame, rate)
+        res[f"model_p50_latency_ms_{rate}fps"], res[f"model_p99_latency_ms_{rate}fps"] = p50, p99
+        res[f"model_drop_fraction_{rate}fps"] = drop
+    print(
+        f"tracking chain CPU p99 {res['chain_cpu_ms_roi_p99']:.1f} ms, "
+        f"{res['chain_roi_full_frames']} of {len(roi_full)} pairs ran the full chain; modelled on its CPU "
+        f"(a core of its own): 60 fps latency p50 {res['model_p50_latency_ms_60fps']:.1f} / "
+        f"p99 {res['model_p99_latency_ms_60fps']:.1f} ms, "
+        f"{100 * res['model_drop_fraction_60fps']:.1f} % dropped"
+    )
     for rate in (30, 60):
         s = session_at(args.recording, rate, args.seconds, chain, setup, args.record)
         lat = s["latency_ms"]
