@@ -475,7 +475,8 @@ class QualityConfig(_Section):
         5.0,
         ge=0,
         description="a silhouette's contrast-to-noise ratio below this degrades the frame "
-        "(the outline found is biased inward at low contrast)",
+        "(a threshold's outline is biased inward at low contrast; the translucent-tube edge rests "
+        "on its model)",
     )
 
 

@@ -73,9 +73,10 @@ def assess(
     (recordings that deliver clouds) only the length and the base are checked.
     ``image_quality``: the segmentation's figures (``Silhouettes.quality``); a camera whose
     silhouette's contrast-to-noise ratio ``{cam}_cnr`` is below ``config.min_cnr`` degrades
-    the frame: at low contrast the outline found lies inside the true one (a translucent
-    tube's contrast fades toward its rim), so the refined tip is biased by more than its
-    noise says (validate imaging, low-contrast: 0.7-1 mm short at CNR 2.8).
+    the frame: at low contrast a threshold's outline lies inside the true one (a translucent
+    tube's contrast fades toward its rim: 0.7-1 mm short at CNR 2.8), and where the
+    segmentation placed the edge on the translucent tube's model instead (``{cam}_translucent``)
+    the outline rests on that model, so the frame stays degraded with that reason.
     ``empty_outside``: per camera, a box (x0, y0, x1, y1) px outside which its mask is known
     to be empty (the ROI it was segmented in, ``segment(..., roi=)``): the mask's bounding box
     is then read in it only.
@@ -113,7 +114,15 @@ def assess(
         cnr = (image_quality or {}).get(f"{name}_cnr", float("nan"))
         if np.isfinite(cnr) and cnr < config.min_cnr:
             metrics[f"{name}_cnr"] = float(cnr)
-            degraded.append(f"{name}: contrast-to-noise {cnr:.1f}, the outline is biased")
+            if (image_quality or {}).get(f"{name}_translucent", 0.0) > 0:
+                # the edge came from the translucent tube's modelled profile
+                # (segmentation/translucent.py): unbiased on our renders, but it rests on that
+                # model (a chord profile, the optics' blur), which a real tube may not follow
+                degraded.append(
+                    f"{name}: contrast-to-noise {cnr:.1f}, outline from the translucent-tube model"
+                )
+            else:
+                degraded.append(f"{name}: contrast-to-noise {cnr:.1f}, the outline is biased")
     if masks and cameras:
         Cs = _resample(C, _STEP_M)  # once for all cameras
         for name, mask in masks.items():

@@ -130,6 +130,14 @@ def test_a_low_contrast_silhouette_degrades_the_frame(scene):
     a = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig(),
                masks=masks, cameras=rec.rig.cameras, image_quality=low)  # fmt: skip
     assert a.quality == "degraded" and "contrast-to-noise 2.8" in a.reason
+    assert "the outline is biased" in a.reason
+    # the segmentation's translucent-tube edge (segmentation/translucent.py): still degraded,
+    # and the reason names the model the outline rests on instead of a bias
+    model = {**low, **{f"{c}_translucent": 1.0 for c in masks}}
+    m = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig(),
+               masks=masks, cameras=rec.rig.cameras, image_quality=model)  # fmt: skip
+    assert m.quality == "degraded" and "translucent-tube model" in m.reason
+    assert "biased" not in m.reason
     fine = {f"{c}_cnr": 12.0 for c in masks}
     b = assess(_fit(rec, C), rec.catheter, rec.T_world_base, QualityConfig(),
                masks=masks, cameras=rec.rig.cameras, image_quality=fine)  # fmt: skip
