@@ -381,6 +381,13 @@ def _record_child(read_fd: int, write_fd: int) -> None:
 
     rx, tx = Connection(read_fd, writable=False), Connection(write_fd, readable=False)
     path, kwargs = rx.recv()
+    # the whole child at the writer's lower priority (it shares no GIL with the chain, so
+    # unlike a thread it cannot hold up the chain when preempted): on a busy machine the
+    # recording loses pairs (counted), the tracking does not
+    try:
+        os.nice(max(0, int(kwargs.get("nice", 10))))
+    except OSError:
+        pass
     try:
         rec = SessionRecorder(path, **kwargs)
     except BaseException as e:
