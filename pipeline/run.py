@@ -175,8 +175,14 @@ def background_notes(rec, chain: VisionChain, logger: Logger) -> list[str]:
 
 
 def open_run_recording(recording_path):
-    """The recording as a run reads it: bad frames are yielded as dropped, not raised."""
-    return open_recording(recording_path, on_bad_frame="drop")
+    """The recording as a run reads it: bad frames are yielded as dropped, not raised, and
+    without the simulator's truth masks (truth/masks/, or the fast store's mask messages),
+    which no stage of a run reads: two more images a frame to decode (~10 ms a PNG pair,
+    ~7 ms CPU in the fast store)."""
+    rec = open_recording(recording_path, on_bad_frame="drop")
+    if getattr(rec, "load_masks", False):
+        rec.load_masks = False
+    return rec
 
 
 def vision_frames(
