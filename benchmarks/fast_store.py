@@ -1,6 +1,7 @@
 """``cathtrack run`` end to end on the PNG folder and on the fast store (issue 14's 2x target).
 
-Run: ``.venv/bin/python benchmarks/fast_store.py [--source DIR] [--frames N] [--reps R] [--json]``
+Run: ``.venv/bin/python benchmarks/fast_store.py [--source DIR] [--frames N] [--reps R]
+[--threads N] [--one-thread] [--json]``
 
 The source is a PNG recording folder (default: the 1640-frame ``helix`` of
 ``runs/validate_prbm/helix``; ``cathtrack simulate helix --format png --out DIR`` makes one).
@@ -9,8 +10,15 @@ Its first ``--frames`` frames (all with ``--frames 0``) are copied once into two
 ``recording.mcap`` (RawImage + lz4). Then the run (``pipeline.run.run_recording``, what
 ``cathtrack run`` calls; ``--cli``: the command itself as a child process) goes over each,
 alternately (PNG, fast, PNG, fast, ... so that a load change hits both), with the same
-default config, run.mcap written as usual. Per run: wall time and CPU time (user + system,
-all threads), and whether ``results.csv`` is byte-identical between the two formats.
+default config, run.mcap written as usual. The vision pass runs on ``--threads`` worker
+threads (default ``[run] threads``: the cores; ``threads`` in the JSON); ``--one-thread`` adds
+a third alternating run, the fast store on one thread (``runs["fast_1"]``, the threads' gain).
+Per run: wall time and CPU time (user + system, all threads), and whether ``results.csv`` is
+byte-identical between the formats (and thread counts).
+
+``--frames 0`` (all 1640 frames of the helix) takes ~10 minutes on the idle machine at one rep:
+the fast copy is made once (~7 GB under ``--work``, ~2 minutes), then ~80 s (PNG) and ~40 s
+(fast) per run.
 
 The decode figures (median per pair, one thread, wall and CPU) of both stores are measured on
 the same folders in this process, and with the vision chain's CPU time per pair (measured here
@@ -90,7 +98,9 @@ def decode_ms(folder: Path, pairs: int = 20, reps: int = 3) -> tuple[float, floa
 
 
 def chain_cpu_ms(folder: Path, frames: int = 8) -> float:
-    """Median thread-CPU ms of today's vision chain per decoded pair (after a warm-up)."""
+    """Median thread-CPU ms of today's vision chain per decoded pair (after a warm-up), on
+    ``frames`` frames spread over the recording (the helix's chain costs ~24 ms at its start,
+    ~32 ms on average over its 1640 frames)."""
     from pipeline.config import Config
     from pipeline.logger import NullLogger
     from pipeline.recording import open_recording
@@ -98,7 +108,8 @@ def chain_cpu_ms(folder: Path, frames: int = 8) -> float:
 
     rec = open_recording(folder)
     chain = VisionChain.from_recording(rec, Config())
-    decoded = [rec.frame(i) for i in range(min(frames + 1, len(rec)))]
+    spread = np.unique(np.linspace(0, len(rec) - 1, frames + 1).round().astype(int))
+    decoded = [rec.frame(int(i)) for i in spread]
     chain.process(decoded[0], NullLogger())  # numba compiles or loads its kernels
     cpu = []
     for fr in decoded[1:]:
@@ -116,7 +127,7 @@ def _summary_row(out: Path, wall: float, cpu: float) -> dict:
             "vision_mean_ms": vision_ms}  # fmt: skip
 
 
-def timed_run(recording: Path, out: Path, cli: bool) -> dict:
+def timed_run(recording: Path, out: Path, cli: bool, threads: int | None = None) -> dict:
     """One ``cathtrack run`` (default config, run.mcap written): wall s, CPU s (user + system,
     every thread), the vision stages' mean ms from its summary.json.
 
@@ -131,7 +142,7 @@ def timed_run(recording: Path, out: Path, cli: bool) -> dict:
         from pipeline.run import run_recording
 
         r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-        run_recording(recording, out, Config(), progress=False)
+        run_recording(recording, out, Config(), progress=False, threads=threads)
         wall = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
@@ -143,6 +154,7 @@ def timed_run(recording: Path, out: Path, cli: bool) -> dict:
         "--out",
         str(out),
         "-q",
+        *([] if threads is None else ["--threads", str(threads)]),
     ]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -156,19 +168,33 @@ def timed_run(recording: Path, out: Path, cli: bool) -> dict:
 
 
 def bench(
-    source: Path, work: Path, frames: int, reps: int, cli: bool = False, fast: Path | None = None
+    source: Path,
+    work: Path,
+    frames: int,
+    reps: int,
+    cli: bool = False,
+    fast: Path | None = None,
+    threads: int | None = None,
+    one_thread: bool = False,
 ) -> dict:
+    from pipeline.config import Config
+    from pipeline.run import vision_threads
+
     work.mkdir(parents=True, exist_ok=True)
     folders = make_subsets(source, work, frames, fast)
     dec = {fmt: decode_ms(folder) for fmt, folder in folders.items()}
     chain_ms = chain_cpu_ms(folders["fast"])  # also compiles the kernels before the runs
-    runs: dict[str, list[dict]] = {"png": [], "fast": []}
+    kinds = {"png": ("png", threads), "fast": ("fast", threads)}
+    if one_thread:
+        kinds["fast_1"] = ("fast", 1)
+    runs: dict[str, list[dict]] = {k: [] for k in kinds}
+    load = [os.getloadavg()]
     for _ in range(reps):
-        for fmt in ("png", "fast"):  # alternated: a load change hits both
-            runs[fmt].append(timed_run(folders[fmt], work / f"run_{fmt}", cli))
-    same = (work / "run_png" / "results.csv").read_bytes() == (
-        work / "run_fast" / "results.csv"
-    ).read_bytes()
+        for kind, (fmt, n_threads) in kinds.items():  # alternated: a load change hits all
+            runs[kind].append(timed_run(folders[fmt], work / f"run_{kind}", cli, n_threads))
+            load.append(os.getloadavg())
+    csvs = {k: (work / f"run_{k}" / "results.csv").read_bytes() for k in kinds}
+    same = csvs["png"] == csvs["fast"]
     n = runs["png"][0]["frames"]
     med = {
         fmt: {
@@ -181,7 +207,9 @@ def bench(
         "frames": n,
         "reps": reps,
         "in_process": not cli,
+        "threads": vision_threads(Config(), threads),
         "load_average": list(os.getloadavg()),
+        "load_average_1min_median": float(np.median([x[0] for x in load])),
         "decode_ms_pair_png": dec["png"][0],
         "decode_cpu_ms_pair_png": dec["png"][1],
         "decode_ms_pair_fast": dec["fast"][0],
@@ -195,6 +223,11 @@ def bench(
         "speedup_cpu": med["png"]["cpu_s"] / med["fast"]["cpu_s"],
         "results_identical": bool(same),
     }
+    if one_thread:
+        res["wall_s_fast_1thread"] = med["fast_1"]["wall_s"]
+        res["cpu_s_fast_1thread"] = med["fast_1"]["cpu_s"]
+        res["speedup_wall_threads"] = med["fast_1"]["wall_s"] / med["fast"]["wall_s"]
+        res["results_identical_threads"] = bool(csvs["fast_1"] == csvs["fast"])
     # the projection (module docstring), in CPU ms per frame; the PNG decoding's extra cost is
     # the runs' own difference (the decode figures above are taken at another moment's load)
     cpu_fast_ms = 1e3 * med["fast"]["cpu_s"] / n
@@ -220,6 +253,8 @@ def main(argv=None) -> None:
     ap.add_argument("--work", type=Path, default=DEFAULT_WORK, help="folder for copies and runs")
     ap.add_argument("--fast", type=Path, default=None, help="with --frames 0: its fast copy")
     ap.add_argument("--cli", action="store_true", help="runs as child processes (start-up in)")
+    ap.add_argument("--threads", type=int, default=None, help="vision threads (default: cores)")
+    ap.add_argument("--one-thread", action="store_true", help="also the fast store on 1 thread")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = ap.parse_args(argv)
     if not (args.source / "recording.yaml").is_file():
@@ -227,9 +262,11 @@ def main(argv=None) -> None:
             f"error: {args.source}: no recording (make one: cathtrack simulate helix "
             f"--format png --out {args.source})"
         )
-    r = bench(args.source, args.work, args.frames, args.reps, args.cli, args.fast)
+    r = bench(args.source, args.work, args.frames, args.reps, args.cli, args.fast, args.threads,
+              args.one_thread)  # fmt: skip
     print(f"{r['frames']} frames of {args.source.name}, {r['reps']} run(s) per format, "
-          f"load average {r['load_average'][0]:.1f}")  # fmt: skip
+          f"{r['threads']} vision thread(s), load average {r['load_average'][0]:.1f} (median "
+          f"over the runs {r['load_average_1min_median']:.1f})")  # fmt: skip
     print(f"decode per pair (wall / CPU ms): PNG {r['decode_ms_pair_png']:.1f} / "
           f"{r['decode_cpu_ms_pair_png']:.1f}, fast {r['decode_ms_pair_fast']:.1f} / "
           f"{r['decode_cpu_ms_pair_fast']:.1f}")  # fmt: skip
@@ -241,6 +278,11 @@ def main(argv=None) -> None:
           f" projected speedup with today's chain {r['projected_speedup_chain_today']:.2f}x, "
           f"30 ms {r['projected_speedup_chain_30ms']:.2f}x, "
           f"15 ms {r['projected_speedup_chain_15ms']:.2f}x")  # fmt: skip
+    if args.one_thread:
+        print(f"fast store on 1 thread: {r['wall_s_fast_1thread']:.1f} s wall / "
+              f"{r['cpu_s_fast_1thread']:.1f} s CPU: {r['threads']} threads "
+              f"{r['speedup_wall_threads']:.2f}x wall; results.csv "
+              f"{'identical' if r['results_identical_threads'] else 'DIFFERENT'}")  # fmt: skip
     if args.json:
         print(json.dumps(r))
 
