@@ -16,9 +16,9 @@ a third alternating run, the fast store on one thread (``runs["fast_1"]``, the t
 Per run: wall time and CPU time (user + system, all threads), and whether ``results.csv`` is
 byte-identical between the formats (and thread counts).
 
-``--frames 0`` (all 1640 frames of the helix) takes ~10 minutes on the idle machine at one rep:
-the fast copy is made once (~7 GB under ``--work``, ~2 minutes), then ~80 s (PNG) and ~40 s
-(fast) per run.
+``--frames 0`` (all 1640 frames of the helix): the fast copy is made once (~7 GB under
+``--work``, a few minutes), then one rep took 5 minutes with ``--one-thread`` at a load of
+~3.5 (PNG 89 s, fast 73 s, fast on one thread 126 s; ~2.5 minutes without ``--one-thread``).
 
 The decode figures (median per pair, one thread, wall and CPU) of both stores are measured on
 the same folders in this process, and with the vision chain's CPU time per pair (measured here
