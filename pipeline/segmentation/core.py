@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from collections.abc import Mapping
@@ -20,6 +21,7 @@ from pipeline.segmentation.kernels import (
     half_covered,
     half_max_cut,
     labels_in_disc,
+    median_f32,
     nearest_map,
     threshold_near,
 )
@@ -39,6 +41,7 @@ Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1 and y1 exclusive)
 SIGMA_FLOOR_DN = 0.29  # 1/sqrt(12): the 8-bit quantisation of a noise-free image
 
 
+@functools.lru_cache(maxsize=16)
 def _kernel(px: int) -> np.ndarray | None:
     return (
         None if px <= 0 else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
@@ -177,7 +180,7 @@ def segment_one(
     # full resolution looks only next to the coarse foreground: its blocks and their
     # neighbours within two blocks (a block's edge is that far from the pixel edge at most)
     near = cv2.dilate(c8[by0:by1, bx0:bx1], np.ones((5, 5), np.uint8))
-    contrast = float(np.median(seeds_c)) if seeds_c.size else float(strong_c)
+    contrast = float(median_f32(seeds_c)) if seeds_c.size else float(strong_c)
     s_edge = cfg.edge_snr * sigma / (2.0 * math.sqrt(math.pi) * max(contrast, 1e-3))
     s_max = cfg.max_edge_sigma_px
     if prior is not None:

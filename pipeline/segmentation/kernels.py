@@ -4,6 +4,7 @@ threshold), a word at a time, and the pixel count per label of a label image."""
 
 from __future__ import annotations
 
+import functools
 import sys
 
 import cv2
@@ -298,15 +299,23 @@ def robust_sigma_kernel(xf, quant, mad_to_sigma, trunc, trimmed):
     if not trimmed:
         return med, s
     m32 = np.float32(med)
+    inf = np.float32(np.inf)
     for _ in range(3):
         lim = np.float32(9.0 * s * s)
         n, acc = 0, 0.0
+        # the largest r^2 kept and the least left out: whether the next round's limit keeps
+        # the same pixels, known without its pass (then it gives this round's sigma again).
+        # Why: that pass was most of a round's time, and the rounds mostly settle in two
+        kept_hi, out_lo = -inf, inf
         for i in range(xf.size):
             r = xf[i] - m32
             r2 = r * r
             if r2 <= lim:
                 n += 1
                 acc += np.float64(r2)
+                kept_hi = max(kept_hi, r2)
+            else:
+                out_lo = min(out_lo, r2)
         if n < 8:
             break
         s_new = np.sqrt(acc / n) / trunc
@@ -315,6 +324,9 @@ def robust_sigma_kernel(xf, quant, mad_to_sigma, trunc, trimmed):
         if s_new == s:  # converged: the next rounds would keep the same pixels
             break
         s = s_new
+        lim_next = np.float32(9.0 * s * s)
+        if kept_hi <= lim_next < out_lo:  # the same pixels again: the same sigma
+            break
     return med, s
 
 
@@ -329,7 +341,11 @@ def robust_gain_kernel(y, x, quant, mad_to_sigma):
     xi = np.empty(n, np.float32)
     yi = np.empty(n, np.float32)
     t = np.empty(n, np.float32)
-    for _ in range(4):
+    a_prev, b_prev = a, b
+    for it in range(4):
+        if it > 0 and a == a_prev and b == b_prev:
+            break  # a round is a function of (a, b) alone: the rest would repeat this fit
+        a_prev, b_prev = a, b
         a32, b32 = np.float32(a), np.float32(b)
         for i in range(n):
             r[i] = y[i] - (a32 * x[i] + b32)
@@ -435,20 +451,32 @@ def _grow_seeds(d, strong, weak, out, seeds, stack):
 # nearest-neighbour maps (``ymap``, ``xmap``: pixel -> block), never resized to pixels.
 
 
+@functools.lru_cache(maxsize=256)
 def nearest_map(n_src: int, n_dst: int) -> np.ndarray:
     """The source index of each of ``n_dst`` pixels in cv2.resize(..., INTER_NEAREST) from
-    ``n_src`` (int32): OpenCV's own map, read off a resized ramp."""
+    ``n_src`` (int32, read-only): OpenCV's own map, read off a resized ramp. Kept per size:
+    a tracked box keeps its size over many frames (two maps an image were ~10 us each)."""
     ramp = np.arange(n_src, dtype=np.float32)[None, :]
-    return cv2.resize(ramp, (n_dst, 1), interpolation=cv2.INTER_NEAREST)[0].astype(np.int32)
+    out = cv2.resize(ramp, (n_dst, 1), interpolation=cv2.INTER_NEAREST)[0].astype(np.int32)
+    out.flags.writeable = False
+    return out
+
+
+@njit(cache=True, nogil=True)
+def median_f32(x):
+    """np.median of a float32 array (numba's: a selection on a copy; the two middle values'
+    float32 sum halved, as NumPy's mean of them), without NumPy's ~20 us of dispatch."""
+    return np.median(x)
 
 
 def box_diff(img, bg, gain, offset, applied, weak, near, ymap, xmap, threshold):
     """core's |img - (gain bg + offset)| of a grey (H x W) or colour (H x W x 3) crop in
     float32 (the channels' largest), and, when ``threshold`` (no smoothing follows), the
-    pixels above ``weak`` where ``near`` (blocks) allows them (uint8 0/255; else all 0).
+    pixels above ``weak`` where ``near`` (blocks) allows them (uint8 0/255; else None).
     Outputs made by NumPy (see _grow_seeds)."""
     H, W = img.shape[0], img.shape[1]
-    d, raw = np.empty((H, W), np.float32), np.zeros((H, W), np.uint8)
+    d = np.empty((H, W), np.float32)
+    raw = np.zeros((H, W), np.uint8) if threshold else None  # (else threshold_near's)
     g, o = (gain, offset) if applied else (1.0, 0.0)  # x 1 + 0 is x in float32
     if img.ndim == 3:
         _box_diff_colour(img, bg, g, o, d)

@@ -23,6 +23,7 @@ frame would.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -156,6 +157,7 @@ def hysteresis(d: np.ndarray, strong: float, weak: float) -> np.ndarray:
     return seeded[labels]
 
 
+@functools.lru_cache(maxsize=256)  # a pure function of sigma, called twice an image
 def gaussian_noise_gain(sigma_px: float) -> float:
     """Standard deviation of white unit noise after OpenCV's Gaussian blur of ``sigma_px``
     (its separable kernel: sqrt(sum k^2) per axis, squared for two axes)."""
