@@ -38,6 +38,7 @@ from pipeline.segmentation.translucent import chord_cut, signed_diff
 from pipeline.types import Silhouettes
 
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1 (pixels, x1 and y1 exclusive)
+XYWH = tuple[int, int, int, int]  # x, y, width, height (pixels: cv2.boundingRect's)
 SIGMA_FLOOR_DN = 0.29  # 1/sqrt(12): the 8-bit quantisation of a noise-free image
 
 
@@ -518,16 +519,32 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
         cv2.bitwise_or(subc, cv2.compare(labels, k, cv2.CMP_EQ), dst=subc)
     sub8 = empty  # the work box's: the holes and the tube closing reach past the crop
     sub8[cy0:cy1, cx0:cx1] = subc
+    # the kept components' box, from the crop: filling holes keeps it (a hole lies inside),
+    # so the steps below read it instead of each finding it on the work box again (and the
+    # last count reads only it); a filled notch can reach past it, then it is found anew
+    kx, ky, kw, kh = cv2.boundingRect(subc)
+    kbox = (kx + cx0, ky + cy0, kw, kh) if kw else None
     if cfg.fill_holes_px > 0:
-        _fill_holes(sub8, cfg.fill_holes_px, None if prior is None else prior.tube_width_px)
+        tw = None if prior is None else prior.tube_width_px
+        _fill_holes(sub8, cfg.fill_holes_px, tw, box=kbox)
     if fillable is not None:  # after the holes: a highlight's hole is no notch
         r_close = cfg.tube_close_fraction * prior.tube_width_px
-        if _close_tube(sub8, fillable, r_close) and cfg.fill_holes_px > 0:
-            _fill_holes(sub8, cfg.fill_holes_px, prior.tube_width_px)  # what the notch enclosed
+        if _close_tube(sub8, fillable, r_close, box=kbox):
+            kbox = None
+            if cfg.fill_holes_px > 0:  # what the notch enclosed
+                _fill_holes(sub8, cfg.fill_holes_px, prior.tube_width_px)
+    ox = oy = 0
+    cnt, dd = sub8, d
+    if kbox is not None:  # the box's pixels in raster order: the same count, box and sum
+        ox, oy, kw, kh = kbox
+        cnt = sub8[oy : oy + kh, ox : ox + kw]
+        dd = None if d is None else d[oy : oy + kh, ox : ox + kw]
     if d is not None:  # count, box and mean contrast in one compiled pass
-        kept, (bx, by, bw, bh), sum_c = count_box_sum(sub8, d)
+        kept, (bx, by, bw, bh), sum_c = count_box_sum(cnt, dd)
     else:
-        kept, (bx, by, bw, bh) = _count_box(sub8)
+        kept, (bx, by, bw, bh) = _count_box(cnt)
+    if kept:
+        bx, by = bx + ox, by + oy
     q["_kept_px"] = kept
     share = min(1.0, kept / max(n_fg, 1))
     if d is not None and kept:
@@ -547,14 +564,14 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     return sub8, q
 
 
-def _close_tube(sub8: np.ndarray, fillable, r: float) -> bool:
+def _close_tube(sub8: np.ndarray, fillable, r: float, box: XYWH | None = None) -> bool:
     """_close_tube_box on the silhouette's bounding box grown by what the closing reaches
     and a ring of background (at even offsets: the same half-resolution pixels): distances
     inside it are those of the whole box. Why: the two distance transforms and the labelling
-    cost ~0.5 ms an image on the box."""
+    cost ~0.5 ms an image on the box. ``box``: the silhouette's (x, y, w, h), if known."""
     if sub8.shape[0] % 2 or sub8.shape[1] % 2:  # an odd box: its half resolution is not 2 x 2
         return _close_tube_box(sub8, fillable, r)  # pixels (INTER_AREA's fractional weights)
-    bx, by, bw, bh = cv2.boundingRect(sub8)
+    bx, by, bw, bh = cv2.boundingRect(sub8) if box is None else box
     if bw == 0:
         return False
     m = 2 * math.ceil(r) + 8
@@ -578,12 +595,16 @@ def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     the noise of a smoothed difference. The closing also rounds every concave corner (where
     the body meets the wider magnet: ~20 px each), which the area keeps out: the outline fits
     of the tip need those corners sharp. Returns whether a notch was filled."""
-    size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
-    mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
+    if sub8.shape[0] % 2 or sub8.shape[1] % 2:
+        size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
+        mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
+    else:  # the same half-covered 2 x 2 blocks, compiled (kernels.half_covered)
+        mh = half_covered(sub8, 2)
     rh = 0.5 * r
-    dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mh), cv2.DIST_L2, 3), rh, cv2.CMP_LE)
+    not_mh = cv2.bitwise_not(mh)
+    dil = cv2.compare(cv2.distanceTransform(not_mh, cv2.DIST_L2, 3), rh, cv2.CMP_LE)
     closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
-    gap_h = cv2.bitwise_and(closed, cv2.bitwise_not(mh))
+    gap_h = cv2.bitwise_and(closed, not_mh)
     least_h = 0.125 * (2 * r) ** 2  # the least area, in half-resolution pixels
     if cv2.countNonZero(gap_h) < least_h:
         return False
@@ -604,7 +625,9 @@ def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     return bool(notches.size)
 
 
-def _fill_holes(sub8: np.ndarray, max_px: int, tube_width_px: float | None = None) -> None:
+def _fill_holes(
+    sub8: np.ndarray, max_px: int, tube_width_px: float | None = None, box: XYWH | None = None
+) -> None:
     """Fill holes up to ``max_px`` in place: a specular highlight on the body can match the
     background (a catheter's silhouette has none, except a loop of a curled body, which is
     large). Holes are the background regions that do not reach the box's border: a flood fill
@@ -612,11 +635,11 @@ def _fill_holes(sub8: np.ndarray, max_px: int, tube_width_px: float | None = Non
     width, a longer hole no wider than the tube (its largest inscribed disc at most half a
     tube width across, area up to 4 ``max_px``) is filled too: a stretch of a light body in
     front of a backdrop as dark as itself, inside the tube's outline (a loop's inside is as
-    wide as the loop)."""
+    wide as the loop). ``box``: the silhouette's (x, y, w, h), if known."""
     # only the silhouette's bounding box and a pixel around it: every background region
     # that reaches the box's border reaches that ring (background all round), so the holes
     # are those of the whole box. Why: the box is several times the silhouette's box
-    bx, by, bw, bh = cv2.boundingRect(sub8)
+    bx, by, bw, bh = cv2.boundingRect(sub8) if box is None else box
     if bw == 0:
         return
     cx0, cy0 = max(bx - 1, 0), max(by - 1, 0)

@@ -276,16 +276,17 @@ def _med_mad_bins(xf, quant):
             break
         k += 1
     med = lo + k
-    dev = np.zeros(max(hi - med, med - lo) + 1, np.int64)
-    for i in range(n):
-        dev[abs(q[i] - med)] += 1
-    c, k = 0, 0
-    while True:
-        c += dev[k]
-        if c >= half:
-            break
-        k += 1
-    return med, k
+    # the MAD from the same histogram: |q - med| = d counts h[med + d] + h[med - d] (d > 0),
+    # the histogram of the deviations without a third pass over the sample (~13 us a call)
+    nb = h.size
+    c, d = h[k], 0
+    while c < half:
+        d += 1
+        if k + d < nb:
+            c += h[k + d]
+        if k - d >= 0:
+            c += h[k - d]
+    return med, d
 
 
 @njit(cache=True, nogil=True)
