@@ -595,11 +595,8 @@ def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     the noise of a smoothed difference. The closing also rounds every concave corner (where
     the body meets the wider magnet: ~20 px each), which the area keeps out: the outline fits
     of the tip need those corners sharp. Returns whether a notch was filled."""
-    if sub8.shape[0] % 2 or sub8.shape[1] % 2:
-        size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
-        mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
-    else:  # the same half-covered 2 x 2 blocks, compiled (kernels.half_covered)
-        mh = half_covered(sub8, 2)
+    size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
+    mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
     rh = 0.5 * r
     not_mh = cv2.bitwise_not(mh)
     dil = cv2.compare(cv2.distanceTransform(not_mh, cv2.DIST_L2, 3), rh, cv2.CMP_LE)
