@@ -350,8 +350,8 @@ def test_an_interrupted_run_keeps_every_finished_frame(recording, complete_run, 
 
     out = tmp_path / "run"
     expected = RuntimeError if where == "vision" else KeyboardInterrupt
-    with pytest.raises(expected):
-        run_recording(recording, out, _config(), progress=False,
+    with pytest.raises(expected):  # two threads: frames 4 and 5 are in flight when 3 fails
+        run_recording(recording, out, _config(), progress=False, threads=2,
                       logger_factory=lambda o, c: Cut(o / "run.mcap", c.logging))  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
     done = 2 if where == "vision" else 5
