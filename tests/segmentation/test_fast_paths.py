@@ -21,8 +21,10 @@ from pipeline.segmentation.kernels import (
     half_covered,
     half_max_cut,
     labels_in_disc,
+    median_f32,
     nearest_map,
     robust_gain_kernel,
+    robust_sigma_kernel,
 )
 from pipeline.segmentation.stats import (
     MAD_TO_SIGMA,
@@ -245,3 +247,66 @@ def test_tube_closing_on_the_silhouettes_box_equals_the_whole_box(shape):
     assert core._close_tube(got, fillable, 14.0)
     assert np.array_equal(got, whole)
     assert d.shape == got.shape and np.count_nonzero(got) > np.count_nonzero(sub8)
+
+
+def _sigma_all_rounds(xf):
+    """robust_sigma_kernel as it was before its early stop (every round run until sigma
+    repeats; the MAD from a histogram of the deviations), in plain Python: the reference."""
+    q = np.rint(xf * np.float32(QUANT)).astype(np.int64)
+    half = (q.size + 1) // 2
+    vals = np.sort(q)
+    mq = int(vals[half - 1])  # the least bin whose cumulative count reaches half
+    madq = int(np.sort(np.abs(q - mq))[half - 1])
+    med = mq / QUANT
+    s = max(MAD_TO_SIGMA * (madq / QUANT), 0.5)
+    m32 = np.float32(med)
+    for _ in range(3):
+        lim = np.float32(9.0 * s * s)
+        n, acc = 0, 0.0
+        for v in xf:
+            r = np.float32(v - m32)
+            r2 = np.float32(r * r)
+            if r2 <= lim:
+                n += 1
+                acc += float(r2)
+        if n < 8:
+            break
+        s_new = math.sqrt(acc / n) / TRUNC_3SIGMA
+        if s_new <= 0:
+            return med, 0.0
+        if s_new == s:
+            break
+        s = s_new
+    return med, s
+
+
+def test_trimmed_sigma_stops_early_with_the_same_bits():
+    """The trimmed sigma stops when the next round would keep the same samples: the same
+    (median, sigma) bits as running every round (residuals with and without a gain applied,
+    outliers, ties, a sample that settles at once)."""
+    rng = np.random.default_rng(21)
+    for trial in range(40):
+        n = int(rng.integers(20, 1500))
+        x = rng.normal(0, rng.uniform(0.3, 9), n)
+        if trial % 2:
+            x = np.rint(x)  # integer residuals (no gain): many ties at the limits
+        x[: n // 8] += 80 * (trial % 3 == 0)  # a catheter's pixels
+        xf = (x * (1.0 if trial % 4 else 0.9993) + 0.05 * (trial % 5)).astype(np.float32)
+        got = robust_sigma_kernel(xf, QUANT, MAD_TO_SIGMA, TRUNC_3SIGMA, True)
+        assert got == _sigma_all_rounds(xf), trial
+
+
+def test_compiled_median_and_the_lazily_zeroed_mask():
+    rng = np.random.default_rng(22)
+    for n in (1, 2, 7, 100, 1501):
+        x = (rng.uniform(0, 300, n) * (1 if n % 2 else 8)).astype(np.float32)
+        x0 = x.copy()
+        assert float(median_f32(x)) == float(np.median(x))
+        assert np.array_equal(x, x0)  # its input kept
+    m = core._zeros_mask(1216, 1936)  # the mapped path (over 1 MiB)
+    assert m.shape == (1216, 1936) and m.dtype == np.bool_ and m.flags.c_contiguous
+    assert m.flags.writeable and not m.any()
+    m[100:120, 5:9] = True
+    assert int(np.count_nonzero(m)) == 80 and not core._zeros_mask(1216, 1936).any()
+    small = core._zeros_mask(30, 40)
+    assert small.shape == (30, 40) and not small.any()
