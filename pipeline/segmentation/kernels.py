@@ -534,10 +534,19 @@ def _threshold_runs(ds, w32, near, ymap, starts, raw):
     nb = near.shape[1]
     for y in range(H):
         row, src, out = near[ymap[y]], ds[y], raw[y]
-        for j in range(nb):
-            if row[j]:
-                for x in range(starts[j], starts[j + 1]):
-                    out[x] = 255 if src[x] > w32 else 0
+        j = 0
+        while j < nb:
+            if not row[j]:
+                j += 1
+                continue
+            k = j + 1  # a run of near blocks is one run of columns (one loop: it vectorises)
+            while k < nb and row[k]:
+                k += 1
+            x0 = starts[j]
+            seg, dst = src[x0 : starts[k]], out[x0 : starts[k]]
+            for x in range(seg.shape[0]):
+                dst[x] = 255 if seg[x] > w32 else 0
+            j = k
 
 
 @njit(cache=True, nogil=True)
