@@ -29,6 +29,12 @@
   square where it is resolved, about zero for a clean outline), propagated by the fit's
   sensitivity to it (a nuisance parameter left out of the fit). Neither changes the fit;
   they add to its covariance.
+* :func:`length_covariance`: the error along the magnet's axis that the outline cannot see (a
+  cap pulled along its axis, e.g. by a shadow, looks like a moved tip) but the catheter's
+  known length does: the body is joined to the magnet and does not stretch, so its fitted
+  length from the known base measures the tip's along-axis error; its square less the
+  variance the covariance already gives it and the body's own (the positive part) is added
+  along the axis, and along every axis where a stretch of the body is missing.
 * :func:`calibration_covariance` and :func:`pixel_calibration_jacobian`: the rig file's
   optional 1-sigma calibration uncertainties of a camera (``Camera.sigma_*``) as a covariance of
   the ten parameters ``[dfx, dfy, dcx, dcy (px), w (3, rad), dt (3, m)]`` (camera frame:
@@ -402,6 +408,45 @@ def offset_covariance(
     return (S * var) @ S.T
 
 
+def length_covariance(
+    length_residual_m: float,
+    axis_world: np.ndarray,
+    cov_world_m2: np.ndarray,
+    *,
+    isotropic: bool = False,
+) -> np.ndarray:
+    """Covariance (3, 3) m^2 that the tip's error along the magnet's axis adds where the
+    catheter's known length says more than the outline does (issue 13, item 5).
+
+    Moving the distal cap alone along the axis looks, to the magnet's outline, like moving the
+    tip (a shadow lengthening the cap's image), so no outline residual shows it; but the body
+    is joined to the magnet and the catheter does not stretch, so the body's fitted length,
+    measured from the known base (``length_residual_m``: fitted minus known length, the
+    fitted base's offset along the insertion axis added back), is a second measurement of the
+    tip's along-axis error ``e_a``: ``l = e_a + b`` with ``b`` the body's own length error.
+    With ``E[l^2] = s_a^2 + d^2 + s_b^2`` (``s_a^2 = u^T C u`` the along-axis variance the
+    covariance already holds, ``d`` the unknown error it misses), the variance added is
+    ``(l^2 - s_a^2 - s_b^2)_+`` along ``u``: the positive part, as for a view's common offset
+    (:func:`offset_covariance`). ``s_b = s_a``: the body's outline carries the magnet's noise
+    (measured on the clean renders of ``cathtrack validate imaging``: RMS of ``l - e_a``
+    3.1 um with the base's offset removed, ``s_a`` 3.1 um RMS).
+
+    ``isotropic``: the body is short because a stretch of it is missing or hidden (the
+    frame's length check failed): the tip can then be off by up to ``|l|`` in a direction
+    nothing measures, so the same variance is added along every axis."""
+    # on Python floats: a frame's call is a few scalar operations, which NumPy's per-call
+    # overhead on 3-vectors would make ~10x dearer
+    u = np.asarray(axis_world, dtype=np.float64).tolist()
+    C = np.asarray(cov_world_m2, dtype=np.float64).tolist()
+    uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    s_a2 = sum(u[i] * C[i][j] * u[j] for i in range(3) for j in range(3)) / uu
+    extra = max(float(length_residual_m) ** 2 - 2.0 * s_a2, 0.0)
+    if isotropic:
+        return extra * np.eye(3)
+    k = extra / uu
+    return np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
+
+
 def calibration_covariance(camera: Camera) -> np.ndarray | None:
     """The 10 x 10 covariance of ``[dfx, dfy, dcx, dcy, w, dt]`` from the camera's calibration
     sigmas (diagonal; an unknown sigma counts as zero), or None if the rig gave none."""
@@ -450,6 +495,7 @@ __all__ = [
     "correlation_length",
     "correlation_time",
     "coverage",
+    "length_covariance",
     "local_scatter",
     "misfit_information",
     "nees",

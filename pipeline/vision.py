@@ -13,6 +13,7 @@ protocols that perturb what flows between them (noise on the cloud, on the outli
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
@@ -34,6 +35,7 @@ from pipeline.segmentation.core import SIGMA_FLOOR_DN
 from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
+from pipeline.uncertainty import length_covariance
 
 
 class StageTimer:
@@ -197,6 +199,11 @@ class VisionChain:
             empty_outside=rois,
         )
 
+    def _length_ref(self) -> tuple[np.ndarray, float]:
+        """What the tip's covariance measures the fitted length against (:func:`_tip_cov`): the
+        known base pose (4, 4) and the length check's tolerance (m)."""
+        return self.T_world_base, self.config.quality.length_tol * self.catheter.length_m
+
     def with_tip(self, fit: LinkFit, tip_world: np.ndarray) -> LinkFit:
         """The fit with its tip replaced by a refined one (3,) m (the silhouettes' magnet)."""
         return with_tip(fit, tip_world, self.T_world_base)
@@ -290,7 +297,7 @@ class VisionChain:
         final = fit if ref is None else ref.fit
         with timer("quality"):
             judged = self.assess(final, sil, () if ref is None else ref.reasons)
-        out = _output(frame, sil, carved, filtered, final, ref, timer, judged)
+        out = _output(frame, sil, carved, filtered, final, ref, timer, judged, self._length_ref())
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
@@ -336,7 +343,7 @@ class VisionChain:
         if judged.quality != "ok":
             return None  # the full chain judges this frame
         self.log_images(frame, sil, log)
-        out = _output(frame, sil, None, None, ref.fit, ref, timer, judged)
+        out = _output(frame, sil, None, None, ref.fit, ref, timer, judged, self._length_ref())
         out = replace(out, metrics={**out.metrics, "warm_start": 1.0})
         if keep_images:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
@@ -547,7 +554,9 @@ def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> 
     )
 
 
-def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -> VisionOutput:
+def _output(
+    frame, sil, carved, filtered, fit, ref, timer, judged: Assessment, length_ref=None
+) -> VisionOutput:
     metrics = {"fit_residual_rms_m": fit.residual_rms_m}
     if carved is not None:  # a warm-started frame has no cloud
         metrics |= {"n_carved": float(len(carved)), "n_filtered": float(len(filtered))}
@@ -580,17 +589,46 @@ def _output(frame, sil, carved, filtered, fit, ref, timer, judged: Assessment) -
         metrics=metrics,
         quality=judged.quality,
         quality_reason=judged.reason,
-        tip_cov_world_m2=_tip_cov(tip, fit),
+        tip_cov_world_m2=_tip_cov(tip, fit, judged, length_ref),
     )
 
 
-def _tip_cov(tip: TipRefinement | None, fit: LinkFit) -> np.ndarray | None:
+def _tip_cov(
+    tip: TipRefinement | None,
+    fit: LinkFit,
+    judged: Assessment | None = None,
+    length_ref: tuple[np.ndarray, float] | None = None,
+) -> np.ndarray | None:
     """The vision tip's covariance (3, 3) m^2: the silhouette refinement's, when the final
-    tip is the refined one and the refinement gives one (pipeline/tip.py); else None."""
+    tip is the refined one and the refinement gives one (pipeline/tip.py); else None.
+
+    With the frame's quality figures (``judged``: its ``length_err_mm``) and ``length_ref``
+    (the known base pose T_world_base (4, 4), the length check's tolerance in m), the error
+    along the magnet's axis that the catheter's known length shows and the outline does not
+    (a cap pulled along its axis by a shadow) is added (pipeline/uncertainty.py
+    ``length_covariance``): the fitted length's error, measured from the known base (the
+    fitted base's offset along the insertion axis added back: a base placed a few um short,
+    or hidden in a sheath, is not the tip's error), beyond what the tip's and the body's own
+    along-axis variances explain. Where the body is short by more than the length check's
+    tolerance a stretch of it is missing (hidden by an occluder or a coil's edge) and the tip
+    may be off by as much in a direction nothing measures: the same variance on every axis
+    (a body too long holds something that is not the catheter, e.g. a sheath's image; its
+    tip is the magnet's outline's). ~10 us a frame."""
     cov = None if tip is None else getattr(tip, "cov_world_m2", None)
     if cov is None or not np.allclose(fit.tip_world, tip.tip_world, rtol=0, atol=1e-9):
         return None
-    return np.asarray(cov, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    length_err_mm = None if judged is None else judged.metrics.get("length_err_mm")
+    if length_ref is None or length_err_mm is None or not math.isfinite(length_err_mm):
+        return cov
+    T, tol_m = length_ref
+    C = fit.joints_world if fit.centerline_world is None else fit.centerline_world
+    b, t, z = C[0].tolist(), T[:3, 3].tolist(), T[:3, 2].tolist()
+    hidden_m = sum((b[i] - t[i]) * z[i] for i in range(3))
+    residual_m = 1e-3 * float(length_err_mm) + hidden_m
+    return cov + length_covariance(
+        residual_m, tip.direction_world, cov, isotropic=residual_m < -tol_m
+    )
 
 
 def _tip_off_the_body(masks, cameras, cat, cl: CenterlineRefinement) -> TipRefinement:

@@ -443,3 +443,47 @@ def test_validate_imaging_reports_the_coverage_interval():
 
     assert m["coverage_95_interval"] == pytest.approx(binomial_interval(2, 3))
     assert vi._coverage_cell(m) == "67 % (9-99)"
+
+
+def test_length_term_against_monte_carlo():
+    """pipeline/uncertainty.py length_covariance: each trial's tip error is the covariance's
+    own (C) plus an unknown error d along the magnet's axis u (std k s_a, s_a^2 = u^T C u: a
+    cap pulled along its axis, which no outline residual shows), and the body's length from
+    the known base measures the along-axis error with the body's own error (std s_a). The
+    predicted along-axis variance against the empirical one, and the coverage. Measured
+    (4000 trials): predicted / empirical 1.12 and 1.01 for k = 2 and 5, coverage 0.89-0.91
+    and mean NEES 3.9-4.0 (without the term 0.56 / 0.27 and 11 / 53); for k = 0 the positive
+    part adds 2 phi(1) 2 s_a^2 = 0.968 s_a^2 (closed form). Across the axis nothing changes."""
+    from pipeline.uncertainty import length_covariance
+
+    rng = np.random.default_rng(11)
+    u = np.array([0.3, -0.4, 0.866])
+    u /= np.linalg.norm(u)
+    A = rng.normal(size=(3, 3)) * 3e-6
+    C = A @ A.T + 1e-12 * np.eye(3)
+    s_a = np.sqrt(u @ C @ u)
+    n = 4000
+    for k in (0.0, 2.0, 5.0):
+        e = rng.multivariate_normal(np.zeros(3), C, size=n) + k * s_a * rng.normal(size=(n, 1)) * u
+        length_residual = e @ u + s_a * rng.normal(size=n)
+        preds = [C + length_covariance(r, u, C) for r in length_residual]
+        added = np.mean(preds, axis=0) - C
+        # only along the axis
+        assert np.allclose(added, (u @ added @ u) * np.outer(u, u), rtol=0, atol=1e-6 * s_a**2)
+        ratio = (u @ C @ u + u @ added @ u) / np.mean((e @ u) ** 2)
+        res, before = coverage(list(e), preds), coverage(list(e), [C] * n)
+        print("length term", k, "ratio", ratio, res["coverage"], res["nees_mean"])
+        if k == 0.0:
+            # E[(l^2 - 2 s^2)_+] for l ~ N(0, 2 s^2): 2 s^2 * 2 phi(1)
+            closed = 1.0 + 4.0 * np.exp(-0.5) / np.sqrt(2.0 * np.pi)
+            assert ratio == pytest.approx(closed, abs=0.08)
+            assert res["coverage"] >= before["coverage"]
+        else:
+            assert 0.9 < ratio < 1.25
+            assert res["coverage"] >= 0.85 and before["coverage"] < 0.6
+            assert res["nees_mean"] < 4.5 < before["nees_mean"]
+    # a missing stretch: the same variance on every axis; nothing below the tip's own
+    assert np.allclose(
+        length_covariance(1e-3, u, C, isotropic=True), (1e-6 - 2 * s_a**2) * np.eye(3)
+    )
+    assert np.all(length_covariance(0.5 * s_a, u, C) == 0.0)

@@ -150,3 +150,62 @@ def test_a_silhouette_outside_the_boxes_is_found_by_its_stripe(helix):
     chain3 = VisionChain.from_recording(rec, cfg)
     chain3.process(rec.frame(0))
     assert all(chain3.process(rec.frame(i)).metrics.get("warm_start") for i in (1, 2, 3))
+
+
+def test_tip_covariance_grows_by_a_cap_pulled_along_its_axis():
+    """A rendered arc whose cap's image is pulled out along the magnet's axis by a known 0.1 mm
+    (the magnet rendered longer, as a shadow lengthens it): the refined tip moves out by about
+    as much, which no outline residual shows (its covariance alone: NEES > 1000), but the
+    body, joined to the magnet and measured from the known base, is as much too long;
+    ``_tip_cov`` adds that along the axis (the closed form of
+    pipeline/uncertainty.py length_covariance) and the truth is inside the 95 % ellipsoid.
+    With the cap where it is nothing is added. Measured: tip 103.5 um out along the axis,
+    the length from the known base 103.4 um long (113.3 um without the fitted base's offset
+    along the insertion axis, -9.9 um), NEES 2090 -> 5.5; unperturbed: 3.3 um, NEES 2.7."""
+    from calibration import Rig
+    from pipeline.simulate.catheter import bigmag_catheter
+    from pipeline.simulate.render import Renderer
+    from pipeline.uncertainty import CHI2_3_95, length_covariance
+    from pipeline.vision import _tip_cov
+
+    rig = Rig.load(ROOT / "calibration" / "rigs" / "bigmag_synthetic.yaml")
+    cat = bigmag_catheter()
+    s = np.linspace(0.0, cat.length_m, 401)
+    kappa, normal = 20.0, np.array([0.0, np.cos(0.3), np.sin(0.3)])
+    pts = (np.sin(kappa * s) / kappa)[:, None] * np.array([1.0, 0, 0]) + (
+        (1 - np.cos(kappa * s)) / kappa
+    )[:, None] * normal
+    T_world_base = np.eye(4)  # the base at the origin, inserting along +x (the arc's start)
+    T_world_base[:3, :3] = np.column_stack([[0.0, 0, -1], [0.0, 1, 0], [1.0, 0, 0]])
+    chain = VisionChain.from_config(Config(), rig, cat, T_world_base)
+    # a start a fraction of a mm off the truth, as the carved fit gives
+    wobble = 1e-4 * np.sin(np.arange(len(pts[::8])))[:, None] * normal
+    start = chain.fit_centerline(pts[::8] + wobble)
+    u_true = (pts[-1] - pts[-2]) / np.linalg.norm(pts[-1] - pts[-2])
+    for delta in (0.0, 1e-4):
+        longer = replace(cat, magnet_length_m=cat.magnet_length_m + delta)
+        shape = np.vstack([pts, pts[-1] + delta * u_true]) if delta else pts
+        s_m = np.append(s, s[-1] + delta) if delta else s
+        masks = Renderer(rig, longer).masks(shape, s_m=s_m)
+        ref = chain.refine(start, masks)
+        assert not ref.reasons and ref.centerline is not None
+        judged = chain.assess(ref.fit, None)
+        before = _tip_cov(ref.tip, ref.fit)
+        after = _tip_cov(ref.tip, ref.fit, judged, chain._length_ref())
+        u = ref.tip.direction_world
+        e = ref.tip.tip_world - pts[-1]
+        C = ref.fit.centerline_world
+        base_along = (C[0] - T_world_base[:3, 3]) @ T_world_base[:3, 2]
+        residual = 1e-3 * judged.metrics["length_err_mm"] + base_along
+        print(delta, "e_a", e @ u, "residual", residual, "base", base_along)
+        # the length from the known base measures the along-axis error, and the fitted base's
+        # offset (several um here) is not the tip's
+        assert abs(residual - e @ u) < 5e-6 < abs(base_along)
+        assert np.allclose(after - before, length_covariance(residual, u, before), atol=1e-18)
+        nees_before = e @ np.linalg.solve(before, e)
+        nees_after = e @ np.linalg.solve(after, e)
+        if delta:
+            assert 0.8 * delta < e @ u < 1.2 * delta
+            assert nees_before > 1000 and nees_after < CHI2_3_95
+        else:
+            assert np.allclose(after, before) and nees_after < CHI2_3_95
