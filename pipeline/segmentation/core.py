@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import math
-import mmap
 import weakref
 from collections.abc import Mapping
 
@@ -48,23 +47,6 @@ def _kernel(px: int) -> np.ndarray | None:
     return (
         None if px <= 0 else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     )
-
-
-def _zeros_mask(H: int, W: int) -> np.ndarray:
-    """A zeroed bool H x W mask in pages that the kernel zeroes when first touched (a private
-    anonymous mapping; read-only zero pages where nothing is written). Why: a segmented
-    image writes only its box's rows, yet np.zeros of a 1936 x 1216 mask took ~0.2-0.5 ms a
-    camera (the allocator reuses heap memory and clears all 2.4 MB of it). np.zeros if the
-    mapping fails or the mask is small."""
-    n = H * W
-    if n >= 1 << 20:
-        try:
-            buf = mmap.mmap(-1, n, flags=mmap.MAP_PRIVATE)
-        except (OSError, ValueError, AttributeError):  # (no MAP_PRIVATE off POSIX)
-            pass
-        else:
-            return np.frombuffer(buf, np.bool_).reshape(H, W)
-    return np.zeros((H, W), bool)
 
 
 def check_fraction(camera: str, n_px: int, total_px: int, cfg: SegmentationConfig) -> None:
@@ -305,7 +287,7 @@ def segment_one(
             s2n = sigma * min(1.0, gaussian_noise_gain(s2) * max(st.correlation, 1.0))
             return cv2.compare(d2, float(max(cfg.k_weak * s2n, cfg.min_weak_dn)), cv2.CMP_GT)
 
-    mask = _zeros_mask(H, W)
+    mask = np.zeros((H, W), dtype=bool)
     kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d, fillable)
     if roi is not None:  # the block-aligned box can reach a few pixels past the ROI: only
         # the box's part inside the ROI is written (clearing the mask outside it touched

@@ -296,17 +296,10 @@ def test_trimmed_sigma_stops_early_with_the_same_bits():
         assert got == _sigma_all_rounds(xf), trial
 
 
-def test_compiled_median_and_the_lazily_zeroed_mask():
+def test_compiled_median_matches_numpys():
     rng = np.random.default_rng(22)
     for n in (1, 2, 7, 100, 1501):
         x = (rng.uniform(0, 300, n) * (1 if n % 2 else 8)).astype(np.float32)
         x0 = x.copy()
         assert float(median_f32(x)) == float(np.median(x))
         assert np.array_equal(x, x0)  # its input kept
-    m = core._zeros_mask(1216, 1936)  # the mapped path (over 1 MiB)
-    assert m.shape == (1216, 1936) and m.dtype == np.bool_ and m.flags.c_contiguous
-    assert m.flags.writeable and not m.any()
-    m[100:120, 5:9] = True
-    assert int(np.count_nonzero(m)) == 80 and not core._zeros_mask(1216, 1936).any()
-    small = core._zeros_mask(30, 40)
-    assert small.shape == (30, 40) and not small.any()
