@@ -26,9 +26,12 @@ tracking chain's per-pair CPU times (each pair on a core of its own, the session
 what an idle machine would give, next to the sessions' wall-clock figures, which on a shared
 machine include waiting for a core (the load average is printed with them).
 
+Each session is 12 s (``--seconds``): its first pair has no track and runs the full chain, so
+the max latency is the session's start, and a much shorter session's p99 is that start too.
+
 Targets (issue 15): no drops at 30 fps; at 60 fps p99 latency <= 20 ms and drops <= 1 %.
 
-Example: .venv/bin/python benchmarks/live.py --seconds 4 --json
+Example: .venv/bin/python benchmarks/live.py --seconds 12 --json
 """
 
 from __future__ import annotations
@@ -137,7 +140,9 @@ def _helix(path: Path, frames: int = 60) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--recording", type=Path, default=None, help="default: a simulated helix")
-    ap.add_argument("--seconds", type=float, default=4.0, help="replay length per rate")
+    # 12 s: a session's first pair has no track yet and runs the full chain (~22 ms), and the
+    # pairs behind it wait; over 4 s (240 pairs at 60 fps) those few are the p99 itself
+    ap.add_argument("--seconds", type=float, default=12.0, help="replay length per rate")
     ap.add_argument("--repeats", type=int, default=2, help="passes over the recording (chain)")
     ap.add_argument("--roi-config", type=Path, default=None, help="a config enabling the ROI")
     ap.add_argument("--record", action="store_true", help="write session.mcap as well")
