@@ -11,11 +11,24 @@ from collections.abc import Sequence
 import numpy as np
 
 from pipeline.config import FittingConfig
-from pipeline.fitting.geometry import check_T, circle_radius, menger_curvature, tip_parameters
+from pipeline.fitting.geometry import check_T, circle_radius, tip_parameters
 from pipeline.fitting.kernels import not_a_knot_spline_nb
+from pipeline.fitting.kernels_linkfit import link_terms_nb, residual_terms_nb, theta_nb
 from pipeline.fitting.segments import curvature_segments
 from pipeline.kinematics import theta_from_joints
 from pipeline.types import LinkFit
+
+_ROTATION_OK: bytes = b""  # the last base pose theta_from_joints' check accepted
+
+
+def _check_rotation(T: np.ndarray) -> None:
+    """kinematics' check that T's rotation block is a proper rotation (ValueError), by a
+    2-joint theta_from_joints; once per base pose: the pose is fixed for a recording."""
+    global _ROTATION_OK
+    key = T.tobytes()
+    if key != _ROTATION_OK:
+        theta_from_joints(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), T)
+        _ROTATION_OK = key
 
 
 def with_tip(fit: LinkFit, tip_world: np.ndarray, T_world_base: np.ndarray) -> LinkFit:
@@ -41,19 +54,23 @@ def linkfit_from_joints(
     break_s_m: np.ndarray | None = None,
     segment_curvature_per_m: np.ndarray | None = None,
     residual_rms_m: float = float("nan"),
+    _steps_m: np.ndarray | None = None,
 ) -> LinkFit:
-    """A :class:`LinkFit` (directions, theta, curvature, tip parameters) from joints (n+1, 3)."""
+    """A :class:`LinkFit` (directions, theta, curvature, tip parameters) from joints (n+1, 3).
+
+    ``_steps_m``: internal, the centerline's step lengths when the caller has them."""
     T = check_T(T_world_base)
     J = np.asarray(joints_world, dtype=np.float64)
     if J.ndim != 2 or J.shape[1] != 3 or J.shape[0] < 2 or not np.all(np.isfinite(J)):
         raise ValueError(f"joints_world must be finite with shape (n+1, 3), n >= 1; got {J.shape}")
-    seg = np.diff(J, axis=0)
-    L = np.linalg.norm(seg, axis=1)
+    J = np.ascontiguousarray(J)
+    # compiled (kernels_linkfit: the norms, directions, Menger curvatures and the joint angles'
+    # loop of kinematics.theta_from_joints, ~0.4 ms of small NumPy calls before; the same bits)
+    L, dirs, k_tri = link_terms_nb(J)
     if np.any(L <= 1e-12):
         raise ValueError("joints_world: two consecutive joints coincide")
-    dirs = seg / L[:, None]
-    theta = theta_from_joints(J, T)
-    k_tri = menger_curvature(J[:-2], J[1:-1], J[2:]) if J.shape[0] >= 3 else np.zeros(0)
+    _check_rotation(T)
+    theta = theta_nb(dirs, np.ascontiguousarray(T[:3, :3]))
     if J.shape[0] >= 3:
         r = circle_radius(J)
         k_glob = 0.0 if not np.isfinite(r) else 1.0 / r
@@ -79,7 +96,11 @@ def linkfit_from_joints(
         curvature_breaks=brk_idx,
         centerline_world=centerline_world,
         length_m=float(
-            np.linalg.norm(np.diff(centerline_world, axis=0), axis=1).sum()
+            (
+                np.linalg.norm(np.diff(centerline_world, axis=0), axis=1).sum()
+                if _steps_m is None
+                else _steps_m.sum()
+            )
             if centerline_world is not None
             else L.sum()
         ),
@@ -118,7 +139,8 @@ def linkfit_from_centerline(
         C = np.vstack([C[:1], C[1:][step > 1e-12]])
         if C.shape[0] < 4:
             raise ValueError("centerline_world: fewer than 4 distinct points")
-    u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+        step = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    u = np.concatenate([[0.0], np.cumsum(step)])
     C = np.ascontiguousarray(C)
 
     def spline(t):
@@ -134,12 +156,9 @@ def linkfit_from_centerline(
         else int(cfg.n_links)
     )
     J = spline(np.linspace(0.0, S, n + 1))
-    # model error of the chain: centerline samples against their link
-    i = np.minimum((u / S * n).astype(int), n - 1)
-    a, b = J[i], J[i + 1]
-    ab = b - a
-    tt = np.clip(np.einsum("ij,ij->i", C - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
-    resid = float(np.sqrt(np.mean(np.sum((C - (a + tt[:, None] * ab)) ** 2, axis=1))))
+    # model error of the chain: centerline samples against their link (compiled,
+    # kernels_linkfit.residual_terms_nb: the same bits; the mean stays NumPy's pairwise sum)
+    resid = float(np.sqrt(np.mean(residual_terms_nb(J, C, u))))
     brk, kseg = (np.zeros(0), np.zeros(0))
     if cfg.detect_breaks:
         brk, kseg = curvature_segments(
@@ -152,6 +171,7 @@ def linkfit_from_centerline(
         break_s_m=brk,
         segment_curvature_per_m=kseg,
         residual_rms_m=resid,
+        _steps_m=step,
     )
 
 

@@ -142,3 +142,44 @@ def test_compiled_curvature_segments_match_numpy_path():
         np.testing.assert_allclose(brk, brk_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(curv, curv_ref, rtol=1e-9, atol=1e-9)
         assert curv.size == len(pieces)
+
+
+def test_compiled_chain_terms_match_numpy():
+    """kernels_linkfit against the NumPy expressions linkfit used before: link lengths,
+    directions, Menger curvatures and the residual's terms bit for bit (plain IEEE arithmetic in
+    the same order); the joint angles against kinematics.theta_from_joints to 1e-15 rad (NumPy's
+    3x3 products go to BLAS, whose summation order is the machine's: the kernel reproduces
+    OpenBLAS' fused multiply-adds, bit for bit here, but another BLAS may round otherwise)."""
+    from pipeline.fitting.geometry import T_WORLD_BASE_DEFAULT, menger_curvature
+    from pipeline.fitting.kernels_linkfit import link_terms_nb, residual_terms_nb, theta_nb
+    from pipeline.kinematics import theta_from_joints
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 9):
+        for _ in range(20):
+            J = np.cumsum(rng.normal(0.0, 0.01, (n + 1, 3)), axis=0)
+            if n >= 2 and rng.uniform() < 0.2:  # collinear joints: curvature 0
+                J[2] = J[1] + 0.5 * (J[1] - J[0])
+            L, dirs, k_tri = link_terms_nb(J)
+            seg = np.diff(J, axis=0)
+            L_ref = np.linalg.norm(seg, axis=1)
+            np.testing.assert_array_equal(L, L_ref)
+            np.testing.assert_array_equal(dirs, seg / L_ref[:, None])
+            k_ref = menger_curvature(J[:-2], J[1:-1], J[2:]) if n >= 2 else np.zeros(0)
+            np.testing.assert_array_equal(k_tri, k_ref)
+            q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+            R0 = q * np.sign(np.linalg.det(q))
+            for R in (T_WORLD_BASE_DEFAULT[:3, :3], R0):
+                T = np.eye(4)
+                T[:3, :3] = R
+                theta = theta_nb(dirs, np.ascontiguousarray(R))
+                np.testing.assert_allclose(theta, theta_from_joints(J, T), rtol=0, atol=1e-15)
+            # the residual's squared distances of centerline samples from their link
+            C = J[0] + np.cumsum(rng.uniform(1e-4, 1e-3, (60, 3)), axis=0)
+            u = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+            i = np.minimum((u / u[-1] * n).astype(int), n - 1)
+            a, b = J[i], J[i + 1]
+            ab = b - a
+            t = np.clip(np.einsum("ij,ij->i", C - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
+            ref = np.sum((C - (a + t[:, None] * ab)) ** 2, axis=1)
+            np.testing.assert_array_equal(residual_terms_nb(J, C, u), ref)
