@@ -415,11 +415,19 @@ def curvature_segments_nb(C, tol_rad, max_breaks, min_len_m, margin_m, min_delta
     m = 1
     while m <= max_breaks and np.sqrt(cost_n[m - 1] / K) > tol_rad and m < m_top:
         m += 1
+    # pieces recur across the merge steps (~15 evaluations a call, ~9 distinct, most a circle
+    # fit with an SVD): each (i0, i1) once, as the NumPy path's cache
+    known = np.zeros((K + 1, K + 1), dtype=np.bool_)
+    memo = np.empty((K + 1, K + 1))
     while True:
         b = _bounds_nb(args, m - 1, K)
         curv = np.empty(m)
         for p in range(m):
-            curv[p] = _piece_curvature_nb(C, s, phi, b[p], b[p + 1], margin_m)
+            i0, i1 = b[p], b[p + 1]
+            if not known[i0, i1]:
+                memo[i0, i1] = _piece_curvature_nb(C, s, phi, i0, i1, margin_m)
+                known[i0, i1] = True
+            curv[p] = memo[i0, i1]
             if np.isnan(curv[p]):
                 return False, np.zeros(0), np.zeros(0)
         if m <= 1:
