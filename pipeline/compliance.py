@@ -380,16 +380,32 @@ def refine_output_error(
         for _ in range(2):
             r = resid(x)
             scale = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
-            sol = least_squares(
-                resid,
-                x,
-                bounds=(lo, hi),
-                loss="soft_l1",
-                f_scale=scale,
-                x_scale="jac",
-                max_nfev=max_nfev,
-                workers=pool.map,
-            )
+            # np.errstate: an axis the data hardly constrain has a ~0 Jacobian column, and
+            # x_scale="jac" then overflows scipy's trust-region intersection (a harmless inf:
+            # the box clips the step); such an axis ends on the box and is named in the info
+            try:
+                with np.errstate(over="ignore"):
+                    sol = least_squares(
+                        resid,
+                        x,
+                        bounds=(lo, hi),
+                        loss="soft_l1",
+                        f_scale=scale,
+                        x_scale="jac",
+                        max_nfev=max_nfev,
+                        workers=pool.map,
+                    )
+            except ValueError as e:
+                # a finite-difference column whose solves diverged (NaN angles): scipy's own
+                # words ("array must not contain infs or NaNs") would tell a user nothing
+                if "inf" not in str(e).lower():
+                    raise
+                raise ValueError(
+                    "output-error identification: the PRBM has no equilibrium in some frames "
+                    "at stiffnesses near the fit's path, so the vision angles match no stiffness "
+                    "there (frames where the vision is wrong or a field that the model cannot "
+                    "follow); check the flagged frames, or use method='pinv'"
+                ) from None
             x = sol.x
     K1n = np.exp(sol.x[:m])
     K3n = sol.x[m:] if cubic else np.zeros(m)
@@ -413,6 +429,13 @@ def refine_output_error(
         "output_error_rms_rad": float(np.sqrt(np.mean(sol.fun**2))),
         "output_error_robust_scale_rad": scale,
         "output_error_evaluations": int(sol.nfev),
+        # joint axes whose log K1 ended on the box (two decades from the prior): not
+        # identified by these data, their stiffness is the box's
+        "output_error_at_box_edge": [
+            f"joint {i // 2 + 1} axis {'xy'[i % 2]}"
+            for i in range(m)
+            if min(sol.x[i] - lo[i], hi[i] - sol.x[i]) < 1e-3
+        ],
     }
     return K1n.reshape(-1, 2), K3n.reshape(-1, 2), ci1, ci3, info
 

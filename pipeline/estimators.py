@@ -237,6 +237,9 @@ def identify_from_vision(
         raise ValueError(
             f"identification needs a fixed number of links ([fitting] n_links or --links), got {n!r}"
         )
+    # a suspect frame (pipeline/quality.py: its shape contradicts what we know) takes no part,
+    # as the EKF rejects it: its angles are the fitter's failure, not the catheter's response
+    fits = [None if v.quality == "suspect" else f for v, f in zip(vision, fits, strict=True)]
     n_ok = sum(f is not None for f in fits)
     if n_ok < config.prbm.identify_min_frames:
         raise ValueError(

@@ -170,6 +170,61 @@ def test_output_error_identification_resists_vision_outliers():
     assert out.meta["output_error_rms_rad"] <= out.meta["output_error_rms_rad_before"]
 
 
+def test_output_error_identification_steps_over_stiffnesses_without_equilibrium(monkeypatch):
+    """A trial stiffness whose solve diverges in some frames (NaN angles there: what
+    validate imaging's coil-edge run met) is a bad step, not the end of the identification:
+    it used to raise scipy's "array must not contain infs or NaNs" from least_squares."""
+    lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
+    theta, fields = _synthetic(150, lin)
+    noisy = theta + 0.01 * np.random.default_rng(3).standard_normal(theta.shape)
+    real = Prbm.solve_sequence
+    hits = []
+
+    def diverging(self, *a, **kw):  # the real solve, with two frames lost below a stiffness
+        th, tips, ok = real(self, *a, **kw)
+        # the fit runs from the equation-error start (0.992x the true K1[0, 0] with this noise)
+        # to 1.006x: the solves past 1.003x diverge
+        if self.stiffness.linear_Nm_per_rad[0, 0] > 1.003 * lin.linear_Nm_per_rad[0, 0]:
+            hits.append(1)
+            th, ok = th.copy(), ok.copy()
+            th[[5, 77]] = np.nan
+            ok[[5, 77]] = False
+        return th, tips, ok
+
+    monkeypatch.setattr(Prbm, "solve_sequence", diverging)
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    out = identify(prior, noisy, fields, G, T_WB, delay=0, method="output")
+    assert hits  # the fit did try stiffnesses without equilibrium
+    assert np.all(np.isfinite(out.linear_Nm_per_rad))
+    assert np.abs(out.linear_Nm_per_rad / lin.linear_Nm_per_rad - 1).max() < 0.05
+
+
+def test_solves_diverging_in_a_jacobian_column_give_a_reason_not_scipys_words(monkeypatch):
+    """Solves that diverge only a finite-difference step away from the fit's point (NaN in a
+    Jacobian column: what validate imaging's coil-edge run met) end the identification with
+    its reason; scipy's SVD used to raise "array must not contain infs or NaNs"."""
+    lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
+    theta, fields = _synthetic(150, lin)
+    noisy = theta + 0.01 * np.random.default_rng(3).standard_normal(theta.shape)
+    real = Prbm.solve_sequence
+    seen = []
+
+    def diverging(self, *a, **kw):  # the real solve; NaN a tiny step of K1[1, 1] off a point
+        th, tips, ok = real(self, *a, **kw)
+        k = self.stiffness.linear_Nm_per_rad[1, 1]
+        if any(0 < abs(np.log(k / s)) < 1e-5 for s in seen):
+            th = th.copy()
+            th[[5, 77]] = np.nan
+        seen.append(k)
+        return th, tips, ok
+
+    monkeypatch.setattr(Prbm, "solve_sequence", diverging)
+    prior = Prbm.from_catheter(_catheter(), N, "start")
+    with pytest.raises(ValueError, match="no equilibrium in some frames") as e:
+        identify(prior, noisy, fields, G, T_WB, delay=0, method="output")
+    assert "infs or NaNs" not in str(e.value)
+
+
 # ------------------------------------------------- identification says why it cannot
 
 

@@ -128,7 +128,9 @@ def test_a_run_notes_why_it_cannot_identify():
     theta, _, _ = model.solve_sequence(B, rec.gravity_world, T)
     theta = theta + 1e-3 * np.random.default_rng(3).standard_normal(theta.shape)
     vision = [
-        SimpleNamespace(field_world_T=b, gradient_force_world_N=None, t_ns=f * 100_000_000)
+        SimpleNamespace(
+            field_world_T=b, gradient_force_world_N=None, t_ns=f * 100_000_000, quality="ok"
+        )
         for f, b in enumerate(B)
     ]
     fits = [SimpleNamespace(centerline_world=None, theta=th) for th in theta]
@@ -202,3 +204,32 @@ def test_a_frame_without_a_finite_field_loses_only_its_model_estimates(gravity, 
     err = [np.linalg.norm(r.tips_world["prbm_identified"] - tips[k]) for k, r in
            enumerate(seq.results) if r.index not in lost]  # fmt: skip
     assert max(err) < 1e-4, max(err)
+
+
+def test_suspect_frames_take_no_part_in_identification(helix):
+    """A suspect frame (quality.py: its shape contradicts what we know) is left out of the
+    identification, as the EKF rejects it: its wrong angles change nothing, and the result is
+    that of the same frames without it."""
+    from dataclasses import replace
+
+    from pipeline.config import Config
+    from pipeline.estimators import identify_from_vision, smoothed_fits
+    from pipeline.recording import open_recording
+    from pipeline.run import vision_frames
+
+    cfg = Config()
+    rec = open_recording(helix)
+    vision = vision_frames(helix, range(len(rec)), cfg)
+    fits = smoothed_fits(vision, cfg, rec.T_world_base)
+    bad = [7, 19, 31]
+    wrong = list(fits)
+    for i in bad:  # another frame's shape: the angles of a fitter's failure
+        wrong[i] = fits[(i + 11) % len(fits)]
+    flagged = [replace(v, quality="suspect") if i in bad else v for i, v in enumerate(vision)]
+    dropped = [None if i in bad else f for i, f in enumerate(fits)]
+    kw = dict(cubic=False, bootstrap=0)
+    got = identify_from_vision(rec, flagged, wrong, cfg, **kw)
+    ref = identify_from_vision(rec, vision, dropped, cfg, **kw)
+    np.testing.assert_array_equal(got.linear_Nm_per_rad, ref.linear_Nm_per_rad)
+    unflagged = identify_from_vision(rec, vision, wrong, cfg, **kw)
+    assert not np.array_equal(unflagged.linear_Nm_per_rad, ref.linear_Nm_per_rad)
