@@ -9,6 +9,8 @@ order (no fused multiply-adds: numba does not contract without fastmath), so the
 the same bits; tests/fitting/test_kernels.py holds it to the NumPy path. Sums over more than
 three terms (the residual's mean) are left to NumPy, whose pairwise summation a loop would not
 reproduce. Self-contained: numba's cache does not see a callee's change in another file.
+``error_model="numpy"``: a division by zero (coinciding joints, which the caller then rejects)
+gives IEEE inf/nan as NumPy does instead of raising ZeroDivisionError.
 """
 
 from __future__ import annotations
@@ -36,13 +38,13 @@ def _fma(typingctx, a, b, c):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _norm3(a0, a1, a2):
     # np.linalg.norm of a row: sqrt of the sequential sum of squares
     return math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def residual_terms_nb(J, C, u):
     """The squared distances (K,) of centerline samples C (K, 3) at arc lengths u (K,) from
     their link of the chain J (n+1, 3) (linkfit_from_centerline's model error)."""
@@ -66,7 +68,7 @@ def residual_terms_nb(J, C, u):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def link_terms_nb(J):
     """Link lengths L (n,), directions (n, 3) and triple (Menger) curvatures (n-1,) of joints
     J (n+1, 3) (linkfit_from_joints; geometry.menger_curvature: collinear 0, degenerate nan)."""
@@ -95,7 +97,7 @@ def link_terms_nb(J):
     return L, dirs, k_tri
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def theta_nb(dirs, R0):
     """Joint angles (n, 2) of unit link directions (n, 3) from the base rotation R0 (3, 3):
     kinematics.theta_from_joints' loop (u = R^T d, theta_y = asin(u_x), theta_x =
@@ -106,10 +108,11 @@ def theta_nb(dirs, R0):
     G = np.empty((3, 3))
     for i in range(n):
         d0, d1, d2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
-        # NumPy's R.T @ d (gemv): the plain sequential sum, no fused multiply-add
-        u0 = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
-        u1 = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
-        u2 = R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2
+        # NumPy's R.T @ d (gemv): the plain sequential sum, no fused multiply-add, added to
+        # the zeroed output (0.0 + : a sum of -0.0 terms is +0.0, as BLAS gives it)
+        u0 = 0.0 + ((R[0, 0] * d0 + R[1, 0] * d1) + R[2, 0] * d2)
+        u1 = 0.0 + ((R[0, 1] * d0 + R[1, 1] * d1) + R[2, 1] * d2)
+        u2 = 0.0 + ((R[0, 2] * d0 + R[1, 2] * d1) + R[2, 2] * d2)
         b = math.asin(min(max(u0, -1.0), 1.0))
         a = math.atan2(-u1, u2)
         theta[i, 0], theta[i, 1] = a, b
@@ -121,6 +124,44 @@ def theta_nb(dirs, R0):
         for r in range(3):
             for c in range(3):
                 # NumPy's R @ G (OpenBLAS dgemm): fma(R2 G2, fma(R1 G1, R0 G0))
-                Rn[r, c] = _fma(R[r, 2], G[2, c], _fma(R[r, 1], G[1, c], R[r, 0] * G[0, c]))
+                Rn[r, c] = 0.0 + _fma(R[r, 2], G[2, c], _fma(R[r, 1], G[1, c], R[r, 0] * G[0, c]))
         R = Rn
     return theta
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def tip_terms_nb(tip, o, R):
+    """geometry.tip_parameters (x, d, alpha) of a tip (3,) about the axis through o (3,) along
+        R[:, 2] (R: the base rotation): 1-D dots and norms are NumPy's (BLAS') plain sequential sums
+    from +0.0, and
+        np.mod(a, 2 pi) is fmod shifted into [0, 2 pi) (+0.0 for a multiple)."""
+    z0, z1, z2 = R[0, 2], R[1, 2], R[2, 2]
+    y0, y1, y2 = R[0, 1], R[1, 1], R[2, 1]
+    v0, v1, v2 = tip[0] - o[0], tip[1] - o[1], tip[2] - o[2]
+    x = 0.0 + ((v0 * z0 + v1 * z1) + v2 * z2)  # ddot: from +0.0, sequential
+    w0, w1, w2 = v0 - x * z0, v1 - x * z1, v2 - x * z2
+    d = math.sqrt((w0 * w0 + w1 * w1) + w2 * w2)
+    c0, c1, c2 = z1 * y2 - z2 * y1, z2 * y0 - z0 * y2, z0 * y1 - z1 * y0  # np.cross(zb, yb)
+    a = math.atan2(0.0 + ((w0 * c0 + w1 * c1) + w2 * c2), 0.0 + ((w0 * y0 + w1 * y1) + w2 * y2))
+    tau = 2 * np.pi
+    m = a  # fmod(a, 2 pi) is a itself: |atan2| <= pi
+    if m != 0.0:
+        if m < 0.0:
+            m += tau
+    else:
+        m = 0.0
+    return x, d, m
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def joint_terms_nb(J, R, o):
+    """:func:`link_terms_nb`, :func:`theta_nb` and :func:`tip_terms_nb` of joints J (n+1, 3)
+    in one call (one dispatch instead of three and tip_parameters' seven NumPy calls)."""
+    L, dirs, k_tri = link_terms_nb(J)
+    ok = True
+    for i in range(L.size):
+        if not L[i] > 1e-12:
+            ok = False
+    theta = theta_nb(dirs, R) if ok else np.zeros((0, 2))
+    x, d, a = tip_terms_nb(J[J.shape[0] - 1], o, R)
+    return ok, L, dirs, k_tri, theta, x, d, a

@@ -11,9 +11,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from pipeline.config import FittingConfig
-from pipeline.fitting.geometry import check_T, circle_radius, tip_parameters
+from pipeline.fitting.geometry import check_T, circle_radius
 from pipeline.fitting.kernels import not_a_knot_spline_nb
-from pipeline.fitting.kernels_linkfit import link_terms_nb, residual_terms_nb, theta_nb
+from pipeline.fitting.kernels_linkfit import joint_terms_nb, residual_terms_nb
 from pipeline.fitting.segments import curvature_segments
 from pipeline.kinematics import theta_from_joints
 from pipeline.types import LinkFit
@@ -64,21 +64,22 @@ def linkfit_from_joints(
     if J.ndim != 2 or J.shape[1] != 3 or J.shape[0] < 2 or not np.all(np.isfinite(J)):
         raise ValueError(f"joints_world must be finite with shape (n+1, 3), n >= 1; got {J.shape}")
     J = np.ascontiguousarray(J)
-    # compiled (kernels_linkfit: the norms, directions, Menger curvatures and the joint angles'
-    # loop of kinematics.theta_from_joints, ~0.4 ms of small NumPy calls before; the same bits)
-    L, dirs, k_tri = link_terms_nb(J)
-    if np.any(L <= 1e-12):
+    # compiled (kernels_linkfit: the norms, directions, Menger curvatures, the joint angles'
+    # loop of kinematics.theta_from_joints and the tip parameters, ~0.45 ms of small NumPy
+    # calls before; the same bits)
+    R = np.ascontiguousarray(T[:3, :3])
+    ok, L, dirs, k_tri, theta, x, d, a = joint_terms_nb(J, R, np.ascontiguousarray(T[:3, 3]))
+    if not ok:
         raise ValueError("joints_world: two consecutive joints coincide")
     _check_rotation(T)
-    theta = theta_nb(dirs, np.ascontiguousarray(T[:3, :3]))
     if J.shape[0] >= 3:
         r = circle_radius(J)
         k_glob = 0.0 if not np.isfinite(r) else 1.0 / r
     else:
         k_glob = 0.0
-    # about the calibrated insertion axis (origin and +z of T_world_base), not the fitted first
-    # joint as in the thesis (.2.5): the axis is fixed by the inserter, the first joint is noisy
-    x, d, a = tip_parameters(J[-1], T[:3, 3], T)
+    # x, d, a: about the calibrated insertion axis (origin and +z of T_world_base), not the
+    # fitted first joint as in the thesis (.2.5): the axis is fixed by the inserter, the first
+    # joint is noisy (geometry.tip_parameters, compiled above)
     breaks = np.zeros(0) if break_s_m is None else np.asarray(break_s_m, dtype=np.float64)
     s_j = np.concatenate([[0.0], np.cumsum(L)])
     brk_idx = np.array([int(np.argmin(np.abs(s_j - b))) for b in breaks], dtype=int)

@@ -183,3 +183,36 @@ def test_compiled_chain_terms_match_numpy():
             t = np.clip(np.einsum("ij,ij->i", C - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
             ref = np.sum((C - (a + t[:, None] * ab)) ** 2, axis=1)
             np.testing.assert_array_equal(residual_terms_nb(J, C, u), ref)
+
+
+def test_compiled_tip_terms_match_tip_parameters():
+    """kernels_linkfit.tip_terms_nb against geometry.tip_parameters bit for bit, on tips all
+    round the insertion axis (alpha over [0, 2 pi), on the axis: d = 0, alpha = +0)."""
+    from pipeline.fitting.geometry import T_WORLD_BASE_DEFAULT, tip_parameters
+    from pipeline.fitting.kernels_linkfit import tip_terms_nb
+
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T_rot = np.eye(4)
+    T_rot[:3, :3] = q * np.sign(np.linalg.det(q))
+    T_rot[:3, 3] = rng.normal(0.0, 0.01, 3)
+    for T in (T_WORLD_BASE_DEFAULT, T_rot):
+        R, o = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+        tips = [*(o + rng.normal(0.0, 0.02, (200, 3))), o + 0.03 * R[:, 2], o.copy()]
+        for tip in tips:
+            assert tip_terms_nb(tip, o, R) == tip_parameters(tip, o, T)
+
+
+def test_linkfit_from_joints_still_rejects_bad_chains():
+    """The compiled path keeps linkfit_from_joints' errors: coinciding joints, and a base pose
+    whose rotation block is not a rotation (kinematics' check, also after a good pose)."""
+    from pipeline.fitting import linkfit_from_joints
+
+    J = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.001, 0.0]])
+    linkfit_from_joints(J)
+    with pytest.raises(ValueError, match="coincide"):
+        linkfit_from_joints(np.vstack([J, J[-1:]]))
+    T = np.eye(4)
+    T[0, 0] = 2.0
+    with pytest.raises(ValueError, match="not a proper rotation"):
+        linkfit_from_joints(J, T)
