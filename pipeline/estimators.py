@@ -433,6 +433,19 @@ def _identify_both(rec, vision, fits, config: Config, angles=None):
         pool.shutdown(wait=False, cancel_futures=True)
 
 
+def box_edge_note(model) -> str | None:
+    """The line a run says when the output-error fit left joint axes on its box (two decades
+    from the prior, compliance.refine_output_error): their stiffness is the box's, not the
+    data's (an axis the recording hardly moves). None when there are none."""
+    axes = (model.meta or {}).get("output_error_at_box_edge") or []
+    if not axes:
+        return None
+    return (
+        f"identification: {', '.join(axes)} not identified by these data (the stiffness ended "
+        "on its bound, 100x from the physics prior); the identified models use the bound there"
+    )
+
+
 def build_estimators(
     rec, vision: Sequence, fits: Sequence[LinkFit | None], config: Config, log=None, info=None
 ) -> list:
@@ -454,6 +467,9 @@ def build_estimators(
         except ValueError as e:
             if log is not None:
                 log(f"identified estimators skipped: {e}")
+    note = None if ident is None else box_edge_note(ident[0])
+    if note is not None and log is not None:
+        log(note)
     d_s = 0.0 if ident is None else delay_s(ident[0], rec)
     if ident is not None and info is not None:
         info["identification"] = ident[0]

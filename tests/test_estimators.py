@@ -233,3 +233,14 @@ def test_suspect_frames_take_no_part_in_identification(helix):
     np.testing.assert_array_equal(got.linear_Nm_per_rad, ref.linear_Nm_per_rad)
     unflagged = identify_from_vision(rec, vision, wrong, cfg, **kw)
     assert not np.array_equal(unflagged.linear_Nm_per_rad, ref.linear_Nm_per_rad)
+
+
+def test_axes_left_on_the_box_are_said():
+    """The output-error fit's axes that ended on the stiffness box are named (a stiffness the
+    data did not identify); none, no line."""
+    from pipeline.estimators import box_edge_note
+
+    pinned = SimpleNamespace(meta={"output_error_at_box_edge": ["joint 5 axis y"]})
+    assert "joint 5 axis y not identified" in box_edge_note(pinned)
+    assert box_edge_note(SimpleNamespace(meta={"output_error_at_box_edge": []})) is None
+    assert box_edge_note(SimpleNamespace(meta={})) is None
