@@ -240,7 +240,9 @@ def run_cmd(
         _leaving_on_signal()
         _print_interrupted(out, code)
         raise typer.Exit(code) from None
-    _print_summary(summary, out)
+    from pipeline.run import vision_threads
+
+    _print_summary(summary, out, vision_threads(cfg, threads))
     if summary["frames"] and not summary["processed"]:
         raise typer.Exit(1)  # nothing tracked: a script must not take this for success
 
@@ -280,7 +282,7 @@ def _print_interrupted(out: Path, code: int) -> None:
     Console(stderr=True, highlight=False, soft_wrap=True).print(line)
 
 
-def _print_summary(summary: dict, out: Path) -> None:
+def _print_summary(summary: dict, out: Path, threads: int = 1) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -313,6 +315,11 @@ def _print_summary(summary: dict, out: Path) -> None:
             f"{esc(k)} {v['median_ms']:.1f} ms" for k, v in summary["timings"].items()
         )
         console.print(f"median time per frame: {stages}")
+        if threads > 1:  # wall times: a stage's includes sharing the cores with the others
+            console.print(
+                f"  (wall time of each stage on {threads} vision threads sharing the cores; "
+                "one core's figures: benchmarks/pipeline.py)"
+            )
 
 
 # --- report (pipeline/report.py) ---
