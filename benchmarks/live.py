@@ -61,7 +61,19 @@ def chain_ms(
     """Median wall and CPU (this thread) ms of ``chain.process`` over the decoded frames, after
     two untimed warm-up frames, the passes forwards and backwards as the sessions replay them.
     On a shared machine the wall time includes waiting for a core. ``per_frame`` receives
-    every frame's CPU ms, ``full`` whether it ran the full chain (not tracked)."""
+    every frame's CPU ms, ``full`` whether it ran the full chain (not tracked). On one core, as
+    issue 15's target and benchmarks/pipeline.py measure it: OpenCV's own thread pool off."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _chain_ms(chain, frames, repeats, per_frame, full)
+    finally:
+        cv2.setNumThreads(threads)  # the sessions run as `cathtrack live` does
+
+
+def _chain_ms(chain, frames, repeats, per_frame, full):
     for fr in frames[:2]:  # the first frame runs the full chain, the second fills the caches
         chain.process(fr, NullLogger())
     wall, cpu = [], []
