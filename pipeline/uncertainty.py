@@ -144,10 +144,12 @@ def correlation_time(residuals: np.ndarray, max_lag: int = 30, rho_min: float = 
 
 
 @njit(cache=True, nogil=True)
-def _correlation_time_nb(r, max_lag, rho_min):
+def _correlation_nb(r, max_lag, rho_min):
+    """``(tau, length)``: :func:`correlation_time` and :func:`correlation_length` from one pass
+    over the lags (the lag where the sum stops is the length)."""
     n = r.size
     if n < 8:
-        return 1.0
+        return 1.0, 1
     m = 0.0
     for i in range(n):
         m += r[i]
@@ -158,48 +160,30 @@ def _correlation_time_nb(r, max_lag, rho_min):
         var += c[i] * c[i]
     var /= n
     if var <= 0:
-        return 1.0
+        return 1.0, 1
     tau = 1.0
-    for k in range(1, min(max_lag, n // 4) + 1):
+    last = min(max_lag, n // 4)
+    for k in range(1, last + 1):
         acc = 0.0
         for i in range(n - k):
             acc += c[i] * c[i + k]
         rho = acc / (n * var)
         if rho < rho_min:
-            break
+            return tau, k
         tau += 2.0 * rho
-    return tau
+    return tau, last + 1
+
+
+@njit(cache=True, nogil=True)
+def _correlation_time_nb(r, max_lag, rho_min):
+    return _correlation_nb(r, max_lag, rho_min)[0]
 
 
 def correlation_length(residuals: np.ndarray, max_lag: int = 30, rho_min: float = 0.05) -> int:
     """The first lag (>= 1) whose autocorrelation of the residuals is below ``rho_min``: where
     :func:`correlation_time` stops its sum (``min(max_lag, n // 4) + 1`` if none is)."""
     r = np.ascontiguousarray(residuals, dtype=np.float64).ravel()
-    return int(_correlation_length_nb(r, int(max_lag), float(rho_min)))
-
-
-@njit(cache=True, nogil=True)
-def _correlation_length_nb(r, max_lag, rho_min):
-    n = r.size
-    if n < 8:
-        return 1
-    m = 0.0
-    for i in range(n):
-        m += r[i]
-    m /= n
-    c = r - m
-    var = 0.0
-    for i in range(n):
-        var += c[i] * c[i]
-    if var <= 0:
-        return 1
-    for k in range(1, min(max_lag, n // 4) + 1):
-        acc = 0.0
-        for i in range(n - k):
-            acc += c[i] * c[i + k]
-        if acc / var < rho_min:
-            return k
-    return min(max_lag, n // 4) + 1
+    return int(_correlation_nb(r, int(max_lag), float(rho_min))[1])
 
 
 def local_scatter(residuals: np.ndarray, window: int = 9) -> float:

@@ -4,8 +4,9 @@ each beside nothing but the kernels it calls; the centerline's (projection, loca
 trimming, ends) are in :mod:`pipeline.fitting.kernels_centerline`, the magnet's in
 :mod:`pipeline.fitting.kernels_magnet`.
 
-Numba's cache does not see a change of a callee in another file, so kernels that call each
-other live in one file, and the rest of the package calls them only from Python. The NumPy
+Kernels that call each other live in one file (numba's cache alone would miss a callee's change
+in another; ``pipeline/_numba_cache.py`` now keys the cache by every kernel file's content),
+and the rest of the package calls them only from Python. The NumPy
 versions they are tested against are in ``*_reference.py`` beside the modules that use them.
 """
 

@@ -1,8 +1,8 @@
 """The compiled (numba) kernels of the fitter's centerline steps (projection, local fit,
 trimming, ends, the magnet's distances), each beside nothing but the kernels it calls.
 
-Numba's cache does not see a change of a callee in another file, so kernels that call each
-other live here together (the march, circle and break kernels are in
+Kernels that call each other live here together (numba's cache alone would miss a callee's
+change in another file: ``pipeline/_numba_cache.py``; the march, circle and break kernels are in
 :mod:`pipeline.fitting.kernels`), and the rest of the package calls them only from Python. The
 NumPy versions they are tested against are in ``*_reference.py`` beside the modules that use
 them.

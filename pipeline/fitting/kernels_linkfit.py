@@ -5,10 +5,11 @@ the centerline, the links' lengths and directions, the joint angles (PRBM conven
 Why: :func:`~pipeline.fitting.linkfit.linkfit_from_centerline` on a tracked frame spent most of
 its ~0.9 ms in some 60 small NumPy calls (norms, crosses, a Python loop of 3x3 rotations) on
 six joints. Every expression here is the NumPy one's, operand for operand and in the same
-order (no fused multiply-adds: numba does not contract without fastmath), so the numbers are
+order (no implicit fused multiply-adds: numba does not contract without fastmath; the one
+product NumPy's BLAS fuses, ``R @ G``, is fused here explicitly), so the numbers are
 the same bits; tests/fitting/test_kernels.py holds it to the NumPy path. Sums over more than
 three terms (the residual's mean) are left to NumPy, whose pairwise summation a loop would not
-reproduce. Self-contained: numba's cache does not see a callee's change in another file.
+reproduce.
 ``error_model="numpy"``: a division by zero (coinciding joints, which the caller then rejects)
 gives IEEE inf/nan as NumPy does instead of raising ZeroDivisionError.
 """

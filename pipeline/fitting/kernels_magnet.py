@@ -1,10 +1,11 @@
 """The compiled (numba) kernels of the fitter's magnet step (step 4b,
 :func:`pipeline.fitting.magnet.magnet_by_centroid`), beside nothing but the kernels they call.
 
-Numba's cache does not see a change of a callee in another file, so these kernels call only
-each other (``_linspace_nb`` is :func:`pipeline.fitting.kernels_centerline.linspace_nb` again
-for that reason); the rest of the package calls them only from Python. Their NumPy/SciPy
-reference is :mod:`pipeline.fitting.magnet_reference`.
+The rest of the package calls them only from Python. (A call to another file's kernel, as
+:func:`pipeline.fitting.kernels_centerline.linspace_nb` here, is safe with numba's cache since
+``pipeline/_numba_cache.py`` keys the cache folder by every kernel file's content: numba alone
+would keep the callee's old machine code.) Their NumPy/SciPy reference is
+:mod:`pipeline.fitting.magnet_reference`.
 """
 
 from __future__ import annotations
@@ -12,19 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True, nogil=True)
-def _linspace_nb(lo, hi, num):
-    """np.linspace(lo, hi, num) as NumPy computes it: i * ((hi - lo) / (num - 1)) + lo, the
-    last value ``hi`` itself."""
-    out = np.empty(num)
-    step = (hi - lo) / (num - 1) if num > 1 else 0.0
-    for i in range(num):
-        out[i] = i * step + lo
-    if num > 1:
-        out[num - 1] = hi
-    return out
-
+from pipeline.fitting.kernels_centerline import linspace_nb
 
 # --------------------------------------------------------------------------- the magnet
 # Step 4b (magnet_by_centroid) was ~80 NumPy calls over the cloud and three bounded scalar
@@ -131,7 +120,7 @@ def face_on_nb(coef, c_m, Lm, h):
     """magnet.py's :func:`~pipeline.fitting.magnet._face_on`: (t*, B(t*)), the best of 200
     candidates refined between its neighbours."""
     n = 200
-    ts = _linspace_nb(0.0, 2 * h + Lm, n)
+    ts = linspace_nb(0.0, 2 * h + Lm, n)
     best, ib = np.inf, 0
     for i in range(n):
         t = ts[i]
@@ -370,7 +359,7 @@ def resample_nb(C, step):
         keep[i] = u[i] - u[i - 1] > 1e-12
     Ck, uk = C[keep], u[keep]
     n = max(4, int(np.ceil(uk[-1] / step)) + 1)
-    ui = _linspace_nb(0.0, uk[-1], n)
+    ui = linspace_nb(0.0, uk[-1], n)
     out = np.empty((n, 3))
     for a in range(3):
         out[:, a] = np.interp(ui, uk, np.ascontiguousarray(Ck[:, a]))
@@ -392,7 +381,7 @@ def magnet_by_centroid_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
         if knots[k] <= s_ref - 0.5 * step:
             nb += 1
     n_t = max(2, int(np.ceil(t_face / step)) + 1)
-    tg = _linspace_nb(0.0, t_face, n_t)[:-1]
+    tg = linspace_nb(0.0, t_face, n_t)[:-1]
     Cb = np.empty((nb + tg.size, 3))
     q = 0
     for k in range(knots.size):
@@ -419,7 +408,7 @@ def magnet_by_centroid_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
     Cf[:-1] = Cb
     Cf[-1] = face
     body = resample_nb(Cf, step)
-    tm = _linspace_nb(0.0, Lm, n_m)
+    tm = linspace_nb(0.0, Lm, n_m)
     out = np.empty((body.shape[0] + n_m - 1, 3))
     out[: body.shape[0]] = body
     for i in range(1, n_m):
