@@ -171,9 +171,10 @@ def test_output_error_identification_resists_vision_outliers():
 
 
 def test_output_error_identification_steps_over_stiffnesses_without_equilibrium(monkeypatch):
-    """A trial stiffness whose solve diverges in some frames (NaN angles there: what
-    validate imaging's coil-edge run met) is a bad step, not the end of the identification:
-    it used to raise scipy's "array must not contain infs or NaNs" from least_squares."""
+    """A trial step to a stiffness whose solve diverges in some frames (NaN angles there) is a
+    rejected step, not the end of the identification: the fit stays on the side with
+    equilibria, near the truth. (A divergence inside a finite-difference column is the other
+    case: the next test.)"""
     lin = Stiffness(TRUE.linear_Nm_per_rad, np.zeros((N, 2)))
     theta, fields = _synthetic(150, lin)
     noisy = theta + 0.01 * np.random.default_rng(3).standard_normal(theta.shape)
