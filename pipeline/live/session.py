@@ -22,11 +22,13 @@ the ``finally`` stops acquisition, writes what the recorder holds and closes
 from __future__ import annotations
 
 import csv
-import io
+import gc
 import json
+import os
 import signal
 import threading
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
@@ -36,7 +38,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.config import Config
-from pipeline.io import atomic_write_text
+from pipeline.io import atomic_write_text, default_mode
 from pipeline.live.field_input import FieldReceiver, nan_field
 from pipeline.live.memory import keep_freed_memory
 from pipeline.live.pairing import Pair, Pairer
@@ -167,17 +169,59 @@ def percentiles_ms(values_ns) -> dict:
     }
 
 
+class TipsLog:
+    """``live_tips.csv`` written as the session goes: a row per published tip into
+    ``live_tips.csv.part``, flushed to the OS at least every ``flush_s``, synced and renamed to
+    ``live_tips.csv`` by :meth:`close`. Why streamed: a killed session (SIGKILL, power loss)
+    keeps the tips it published (the ``.part``, every complete line), and a long session holds
+    no rows in memory."""
+
+    def __init__(self, path: str | os.PathLike, flush_s: float = 0.5) -> None:
+        self.path = Path(path)
+        self.part = self.path.with_name(self.path.name + ".part")
+        self._f = open(self.part, "w", newline="", encoding="utf-8")
+        os.fchmod(self._f.fileno(), default_mode())
+        self._w = csv.writer(self._f, lineterminator="\n")
+        self._w.writerow(TIPS_COLUMNS)
+        self._flush_s = float(flush_s)
+        self._flushed = time.monotonic()
+        self.rows = 0
+
+    def write(self, m: Mapping) -> None:
+        """One published message (pipeline/live/publish.py ``tip_message``, sent)."""
+        tip = m["tip_world_m"] or ["", "", ""]
+        self._w.writerow(
+            [m["frame"], m["t_acquired_ns"], m["t_published_ns"], m["status"], m["reason"]]
+            + [repr(float(v)) if v != "" else "" for v in tip]
+        )
+        self.rows += 1
+        if time.monotonic() - self._flushed >= self._flush_s:
+            self._f.flush()
+            self._flushed = time.monotonic()
+
+    def close(self) -> None:
+        """Sync and rename to ``live_tips.csv`` (once; later calls do nothing)."""
+        if self._f.closed:
+            return
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        os.replace(self.part, self.path)
+
+
 @dataclass
 class _Counts:
     acquired: int = 0
     processed: int = 0
     tracked: int = 0
     field_matched: int = 0
-    rows: list = field(default_factory=list)
-    latencies_ns: list = field(default_factory=list)
-    chain_s: list = field(default_factory=list)
-    wait_ns: list = field(default_factory=list)  # acquisition -> taken off the queue
-    publish_ns: list = field(default_factory=list)  # chain done -> message sent
+    # per pair: flat arrays, not lists of objects (why: an hour at 60 fps is 216 000 pairs,
+    # and every container the session keeps per pair is one more object each of Python's full
+    # garbage collections walks, on the chain's thread)
+    latencies_ns: array = field(default_factory=lambda: array("q"))
+    chain_s: array = field(default_factory=lambda: array("d"))
+    wait_ns: array = field(default_factory=lambda: array("q"))  # acquisition -> off the queue
+    publish_ns: array = field(default_factory=lambda: array("q"))  # chain done -> message sent
     # CPU seconds (the thread's own, time.thread_time) per stage, summed over the session
     cpu_s: dict = field(default_factory=lambda: dict.fromkeys(CPU_STAGES, 0.0))
 
@@ -241,8 +285,9 @@ def run_session(
     )
     counts = _Counts()
     acq_error: list[BaseException] = []
-    publisher = view = recorder = None
+    publisher = view = recorder = tips = None
     interrupted = None
+    frozen = False
     old_handlers: dict[int, object] = {}
     wall0 = time.monotonic()
 
@@ -364,6 +409,13 @@ def run_session(
         )
         if on_ready is not None:
             on_ready(endpoints)
+        tips = TipsLog(out / TIPS_NAME)
+        # what exists now (the chain, its compiled kernels, the libraries: ~180 000 objects)
+        # lives as long as the session; frozen, Python's full collections skip it (a full
+        # collection walked it for 40-100 ms on the chain's thread, 3-6 pairs at 60 fps)
+        gc.collect()
+        gc.freeze()
+        frozen = True
         wall0, cpu0 = time.monotonic(), _process_cpu_s()
         acq.start()
         while True:
@@ -396,7 +448,7 @@ def run_session(
             counts.processed += 1
             counts.tracked += msg["status"] == "ok"
             counts.latencies_ns.append(t_pub - fr.t_ns)
-            counts.rows.append(msg)
+            tips.write(msg)
             if view is not None:
                 view.show(fr.images, out_v, msg)  # queued for the view's thread
             counts.cpu_s["view"] += time.thread_time() - c2
@@ -410,10 +462,12 @@ def run_session(
         for sig in old_handlers:
             signal.signal(sig, signal.SIG_IGN)
         try:
-            for closer in (recorder, publisher, view, field_input):
+            for closer in (recorder, publisher, view, field_input, tips):
                 if closer is not None:
                     closer.close()
         finally:
+            if frozen:
+                gc.unfreeze()
             for sig, old in old_handlers.items():
                 signal.signal(sig, old if old is not None else signal.SIG_DFL)
     wall_s = time.monotonic() - wall0
@@ -426,7 +480,6 @@ def run_session(
     summary["cpu_ms_per_pair"] = _cpu_per_pair(counts, recorder, view, process_cpu_s)
     summary["process_cpu_cores"] = process_cpu_s / wall_s if wall_s > 0 else 0.0
     summary["endpoints"] = endpoints if publisher is not None else {}
-    atomic_write_text(out / TIPS_NAME, _tips_csv(counts.rows))
     atomic_write_text(out / SUMMARY_NAME, json.dumps(summary, indent=2) + "\n")
     echo(format_summary(summary))
     return summary
@@ -509,19 +562,6 @@ def _summary(counts, queue_, pairer, source, recorder, field_input, wall_s, inte
         "publish_ms": percentiles_ms(counts.publish_ns),
         "rate_acquired_hz": acquired / wall_s if wall_s > 0 else 0.0,
     }
-
-
-def _tips_csv(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(TIPS_COLUMNS)
-    for m in rows:
-        tip = m["tip_world_m"] or ["", "", ""]
-        w.writerow(
-            [m["frame"], m["t_acquired_ns"], m["t_published_ns"], m["status"], m["reason"]]
-            + [repr(float(v)) if v != "" else "" for v in tip]
-        )
-    return buf.getvalue()
 
 
 def format_summary(s: dict) -> str:

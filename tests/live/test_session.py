@@ -25,6 +25,8 @@ from pipeline.live.session import (
     CPU_STAGES,
     RECORDING_NAME,
     SUMMARY_NAME,
+    TIPS_COLUMNS,
+    TIPS_NAME,
     DropOldestQueue,
     LiveConfig,
     QueueClosed,
@@ -164,6 +166,16 @@ def test_replay_session_end_to_end_and_cathtrack_run_reproduces_it(tmp_path):
         assert len(m["joints_world_m"]) == len(m["theta_rad"]) + 1
         assert m["joints_world_m"][-1] == m["tip_world_m"]
         assert m["field_world_T"] == B_SENT and 0 <= m["field_age_ns"] <= 500e6
+    # live_tips.csv (streamed, then renamed): a row per published message, the same numbers
+    assert not (out / (TIPS_NAME + ".part")).exists()
+    with open(out / TIPS_NAME, newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TIPS_COLUMNS and len(rows) == 1 + len(msgs)
+    for r, m in zip(rows[1:], msgs, strict=True):
+        assert [int(r[0]), int(r[1]), int(r[2]), r[3]] == [
+            m["frame"], m["t_acquired_ns"], m["t_published_ns"], m["status"]
+        ]  # fmt: skip
+        assert [float(v) for v in r[5:8]] == m["tip_world_m"]
     lat = sorted((m["t_published_ns"] - m["t_acquired_ns"]) / 1e6 for m in msgs)
     assert summary["latency_ms"]["max"] == pytest.approx(lat[-1])
     # the session recording re-runs: same vision tips, bit for bit, for every processed frame
@@ -225,3 +237,43 @@ def test_signal_leaves_the_session_mcap_closed_and_readable(tmp_path, sig, code)
     assert counts["/top/image"] == counts["/side/image"] == counts["/field"]
     assert counts["/field"] == summary["recorded"]
     assert n_messages == stats.message_count
+    with open(out / TIPS_NAME, newline="") as f:
+        assert len(list(csv.reader(f))) == 1 + summary["pairs_processed"]
+
+
+def test_sigkill_keeps_the_published_tips(tmp_path):
+    """A killed session (no handler runs) leaves ``live_tips.csv.part`` holding the tips it
+    published, flushed at least every 0.5 s: every complete line parses, in frame order."""
+    out = tmp_path / "s"
+    cmd = [sys.executable, "-m", "pipeline.cli", "live", "--source", "replay", "-r", str(SAMPLE),
+           "--rate-hz", "4", "--no-view", "--no-record", "--tip", "tcp://127.0.0.1:0",
+           "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    part = out / (TIPS_NAME + ".part")
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("live: tips on"), line
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if part.exists() and part.read_text().count("\n") >= 4:  # header + 3 tips
+                break
+            time.sleep(0.05)
+        proc.kill()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / TIPS_NAME).exists() and not (out / SUMMARY_NAME).exists()
+    text = part.read_text()
+    lines = text.split("\n")[:-1]  # the complete ones
+    rows = list(csv.reader(lines))
+    assert tuple(rows[0]) == TIPS_COLUMNS and len(rows) >= 4
+    frames = [int(r[0]) for r in rows[1:]]
+    assert frames == sorted(set(frames))
+    for r in rows[1:]:
+        assert len(r) == len(TIPS_COLUMNS) and r[3] == "ok"
+        assert np.all(np.isfinite([float(v) for v in r[5:8]]))
