@@ -349,6 +349,16 @@ def run_condition(out: Path, name: str, sequence, seed: int, config) -> dict:
     bound = calibration_bound(rec_path, rows)
     if bound is not None:
         res["calibration_bound"] = bound
+    if im.first(CONDITIONS[name][0], im.CalibrationError) is not None:
+        # one rig for every frame makes the coverage all-or-nothing: the coverage and the
+        # bound over a draw per frame (pipeline/validate/imaging_draws.py)
+        from pipeline.validate.imaging_draws import calibration_draws, draws_summary
+
+        t3 = time.perf_counter()
+        draws = calibration_draws(rec_path, config, seed)
+        if draws is not None:
+            res["calibration_draws"] = draws_summary(draws)
+            res["calibration_draws"]["run_s"] = time.perf_counter() - t3
     res["errors_mm"] = [_float(r.get("err_mm", "")) for r in rows]
     return res
 
@@ -365,10 +375,17 @@ def targets_met(name: str, res: dict) -> dict[str, bool]:
     met["no_silent_0.5mm"] = res["silent_over_0.5mm"] == 0
     if res["frames_in_view"]:
         met["dropped_in_view"] = bool(res["dropped_in_view_fraction"] <= DROPPED_TARGET)
-    if res["coverage_95"] is not None:
+    cover = _coverage_of(res)["coverage_95"]
+    if cover is not None:
         lo, hi = COVERAGE_TARGET
-        met["coverage"] = bool(lo <= res["coverage_95"] <= hi)
+        met["coverage"] = bool(lo <= cover <= hi)
     return met
+
+
+def _coverage_of(res: dict) -> dict:
+    """Where the condition's coverage comes from: the per-frame calibration draws where it
+    has them (one rig for all frames gives 0 or 100 %), else its run."""
+    return res.get("calibration_draws") or res
 
 
 def validate_imaging(
@@ -490,8 +507,8 @@ def _row(name: str, r: dict) -> list[str]:
         _fmt(r["tip_max_mm"]),
         str(r["silent_over_0.5mm"]),
         str(r["silent_over_1mm"]),
-        "n/a" if r["coverage_95"] is None else _coverage_cell(r),
-        _fmt(r["nees_mean"], 2),
+        "n/a" if _coverage_of(r)["coverage_95"] is None else _coverage_cell(_coverage_of(r)),
+        _fmt(_coverage_of(r)["nees_mean"], 2),
         "met" if not missed else "missed: " + ", ".join(missed),
     ]
 
@@ -501,6 +518,34 @@ def _coverage_cell(r: dict) -> str:
     iv = r.get("coverage_95_interval")
     cell = f"{100 * r['coverage_95']:.0f} %"
     return cell if iv is None else cell + f" ({100 * iv[0]:.0f}-{100 * iv[1]:.0f})"
+
+
+def _draws_lines(draws: dict) -> list[str]:
+    lines = [
+        "",
+        "### A rig drawn for every frame",
+        "",
+        "One rig for all frames gives an error that hardly changes from frame to frame, so its "
+        "coverage is 0 or 100 % by one draw's chance. Here each frame is tracked by the "
+        "vision chain (no warm start) with its own rig, the true one perturbed by a draw from "
+        "the covariance its rig file states; coverage, NEES (in the table above) and the "
+        "bound over these draws. ok: the frames reported `ok` against their own bound.",
+        "",
+        "| condition | draws | tracked | flagged % | silent >0.5 | cover95 | NEES | bound RMS "
+        "| ours RMS | ours / bound | bound RMS (ok) | ours RMS (ok) | ours / bound (ok) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: |",
+    ]
+    for n, d in draws.items():
+        cover = "n/a" if d["coverage_95"] is None else _coverage_cell(d)
+        lines.append(
+            f"| {n} | {d['draws']} | {d['tracked']} | {100 * d['flagged_fraction']:.0f} | "
+            f"{d['silent_over_0.5mm']} | {cover} | {_fmt(d['nees_mean'], 2)} | "
+            f"{d['bound_rms_mm']:.3f} | {d['ours_rms_mm']:.3f} | {d['ratio_to_bound']:.2f} | "
+            f"{d['bound_rms_ok_mm']:.3f} | {d['ours_rms_ok_mm']:.3f} | "
+            f"{d['ratio_to_bound_ok']:.2f} |"
+        )
+    return lines
 
 
 def rich_table(doc: dict):
@@ -558,6 +603,9 @@ def report_markdown(doc: dict) -> str:
                 f"{b['bound_max_mm']:.3f} | {b['ours_rms_mm']:.3f} | "
                 f"{b['ratio_to_bound']:.2f} | {b['ours_vs_bound_rms_mm']:.3f} |"
             )
+    draws = {n: r["calibration_draws"] for n, r in conds.items() if "calibration_draws" in r}
+    if draws:
+        lines += _draws_lines(draws)
     lines += [
         "",
         "## Targets (issue 13)",
