@@ -65,11 +65,17 @@ def test_recordings_hold_their_conditions(protocol):
 
 
 def test_calibration_bound_is_reported(protocol):
-    _, doc = protocol
+    out, doc = protocol
     b = doc["conditions"]["calibration-error"]["calibration_bound"]
     assert b["bound_rms_mm"] > 0.01 and b["image_shift_px"] > 0.1
     assert np.isfinite(b["ours_vs_bound_rms_mm"])
     assert "calibration_bound" not in doc["conditions"]["clean"]
+    # and a rig drawn for every frame: its coverage is the condition's (the one rig's, 0 or
+    # 100 % by one draw's chance, stays in coverage_95)
+    d = doc["conditions"]["calibration-error"]["calibration_draws"]
+    assert d["draws"] == FRAMES and d["bound_rms_mm"] > 0.01 and np.isfinite(d["ours_rms_mm"])
+    assert "calibration_draws" not in doc["conditions"]["clean"]
+    assert "A rig drawn for every frame" in (out / "report.md").read_text()
 
 
 def _cameras():
