@@ -3,6 +3,7 @@ Moved out of core.py (its size); the method is core's (see the package docstring
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -34,6 +35,38 @@ def _close_tube(sub8: np.ndarray, fillable, r: float, box: XYWH | None = None) -
     return _close_tube_box(sub8[cy0:cy1, cx0:cx1], lambda: fillable()[cy0:cy1, cx0:cx1], r)
 
 
+# OpenCV's weights of the 3 x 3 chamfer distance (cv2.DIST_L2, mask 3), as float32
+CHAMFER_HV, CHAMFER_DIAG = float(np.float32(0.955)), float(np.float32(1.3693))
+
+
+@functools.lru_cache(maxsize=64)
+def _chamfer_ball(radius: float) -> np.ndarray | None:
+    """The pixels within ``radius`` of the centre in OpenCV's 3 x 3 chamfer distance (uint8
+    kernel), or None where an offset's distance lies within 1e-4 of the radius.
+
+    Why: _close_tube_box's closing thresholds two distance transforms at the radius (the
+    pixels within it of the mask, then those farther than it from the rest); the 3 x 3
+    chamfer transform is exactly the least chamfer distance ``b min(|dx|, |dy|) + a (max -
+    min)`` to a source pixel (Borgefors 1986: two raster passes are exact for 3 x 3 masks), so
+    those thresholds are a dilation and then an erosion by this ball (outside the image: no
+    source, and not a zero pixel, as cv2.dilate's and cv2.erode's default borders). One
+    morphological closing costs ~half the two transforms (~0.2 ms an image). The transform
+    sums the weights in float32 (a relative error ~1e-6 along a path of ~20 steps): a
+    distance that close to the radius could fall on either side, so such radii keep the
+    transforms."""
+    n = math.ceil(radius / CHAMFER_HV) + 1
+    dy, dx = np.mgrid[-n : n + 1, -n : n + 1]
+    hi, lo = np.maximum(abs(dx), abs(dy)), np.minimum(abs(dx), abs(dy))
+    dist = CHAMFER_DIAG * lo + CHAMFER_HV * (hi - lo)
+    if np.min(np.abs(dist - radius)) < 1e-4:
+        return None
+    ker = (dist <= radius).astype(np.uint8)
+    m = int(np.flatnonzero(ker.any(axis=0))[0])  # the ball is symmetric: crop it evenly
+    ker = np.ascontiguousarray(ker[m : ker.shape[0] - m, m : ker.shape[1] - m])
+    ker.flags.writeable = False
+    return ker
+
+
 def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     """Fill the silhouette's notches of a tube's size, in place: its concavities narrower
     than ``2 r`` (a Euclidean closing by a disc of radius r, from two distance transforms, on
@@ -48,8 +81,12 @@ def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
     rh = 0.5 * r
     not_mh = cv2.bitwise_not(mh)
-    dil = cv2.compare(cv2.distanceTransform(not_mh, cv2.DIST_L2, 3), rh, cv2.CMP_LE)
-    closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
+    ball = _chamfer_ball(rh)
+    if ball is not None:  # the same closing by one morphology call (_chamfer_ball: why)
+        closed = cv2.morphologyEx(mh, cv2.MORPH_CLOSE, ball)
+    else:
+        dil = cv2.compare(cv2.distanceTransform(not_mh, cv2.DIST_L2, 3), rh, cv2.CMP_LE)
+        closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
     gap_h = cv2.bitwise_and(closed, not_mh)
     least_h = 0.125 * (2 * r) ** 2  # the least area, in half-resolution pixels
     if cv2.countNonZero(gap_h) < least_h:

@@ -26,6 +26,7 @@ from pipeline.segmentation.kernels import (
     nearest_map,
     threshold_near,
 )
+from pipeline.segmentation.kernels_coarse import coarse_fast_ok, coarse_pass
 from pipeline.segmentation.prior import TubePrior
 from pipeline.segmentation.stats import (
     FrameStats,
@@ -151,18 +152,26 @@ def segment_one(
         cx1, cy1 = min(-(-x1 // f), Wc), min(-(-y1 // f), Hc)
     if cx1 <= cx0 or cy1 <= cy0:
         return np.zeros((H, W), bool), _empty_quality(sigma, st)
-    ic = block_means(g_img[cy0 * f : cy1 * f, cx0 * f : cx1 * f], f)
-    bc = prep["coarse"][cy0:cy1, cx0:cx1]
-    if st.applied:
-        bc = bc * np.float32(st.gain) + np.float32(st.offset_dn)
-    dc = cv2.absdiff(ic, bc)
-    if cfg.threshold_mode == "otsu":
-        t_otsu, _ = cv2.threshold(cv2.convertScaleAbs(dc), 0, 255, cv2.THRESH_OTSU)
-        strong_c = weak_c = max(float(cfg.threshold), float(t_otsu))
-    # hysteresis by flood fill from the seeds (kernels.grow_seeds: stats.hysteresis' mask, the
-    # seeds' values with it): only the seeded components are visited, not every weak block
-    coarse, seeds_c = grow_seeds(dc, strong_c, weak_c)
-    n_coarse = int(np.count_nonzero(coarse))
+    region = g_img[cy0 * f : cy1 * f, cx0 * f : cx1 * f]
+    bc0 = prep["coarse"][cy0:cy1, cx0:cx1]
+    if cfg.threshold_mode != "otsu" and coarse_fast_ok(region, f):
+        # block means, difference, seeds and their growth in one compiled pass and a flood
+        # fill from the seeds it listed (kernels_coarse: the chain below, bit for bit)
+        dc, coarse, seeds_c, n_coarse, cbox = coarse_pass(
+            region, bc0, st.gain, st.offset_dn, st.applied, strong_c, weak_c
+        )
+    else:
+        ic = block_means(region, f)
+        bc = bc0 * np.float32(st.gain) + np.float32(st.offset_dn) if st.applied else bc0
+        dc = cv2.absdiff(ic, bc)
+        if cfg.threshold_mode == "otsu":
+            t_otsu, _ = cv2.threshold(cv2.convertScaleAbs(dc), 0, 255, cv2.THRESH_OTSU)
+            strong_c = weak_c = max(float(cfg.threshold), float(t_otsu))
+        # hysteresis by flood fill from the seeds (kernels.grow_seeds: stats.hysteresis' mask,
+        # the seeds' values with it): only the seeded components are visited
+        coarse, seeds_c = grow_seeds(dc, strong_c, weak_c)
+        n_coarse = int(np.count_nonzero(coarse))
+        cbox = None
     check_fraction(camera, n_coarse * f * f, H * W, cfg)
     if n_coarse == 0:
         return np.zeros((H, W), bool), _empty_quality(sigma, st)
@@ -171,8 +180,8 @@ def segment_one(
     R = _half_max_radius(cfg, prior)
     margin = cfg.roi_margin_px + max(cfg.open_px, cfg.close_px) + R
     g = -(-margin // f)
-    c8 = coarse.astype(np.uint8)
-    bx, by, bw, bh = cv2.boundingRect(c8)
+    c8 = coarse.view(np.uint8)  # (bool is one byte: 0/1, as astype gives)
+    bx, by, bw, bh = cv2.boundingRect(c8) if cbox is None else cbox
     bx0, by0 = max(bx - g, 0), max(by - g, 0)
     bx1, by1 = min(bx + bw + g, cx1 - cx0), min(by + bh + g, cy1 - cy0)
     x0, y0 = (cx0 + bx0) * f, (cy0 + by0) * f
@@ -226,6 +235,8 @@ def segment_one(
     if translucent:
         # the signed difference (the tube's polarity from the coarse foreground): smoothed,
         # |difference| keeps ~0.8 sigma of noise everywhere, ~a third of the contrast
+        ic = block_means(region, f)  # (the fast coarse pass keeps only their difference)
+        bc = bc0 * np.float32(st.gain) + np.float32(st.offset_dn) if st.applied else bc0
         polarity = float(np.median((ic - bc)[coarse]))
         box = (wx0, wy0, wx1, wy1)
         d = signed_diff(g_img, prep["grey"], box, st.gain, st.offset_dn, st.applied, polarity)

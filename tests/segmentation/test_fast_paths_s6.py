@@ -1,0 +1,85 @@
+"""This session's fast paths of the segmentation against the OpenCV/NumPy chains they replace
+(written out here as they were): the same bits."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.segmentation.closing import CHAMFER_DIAG, CHAMFER_HV, _chamfer_ball
+from pipeline.segmentation.kernels import block_means, grow_seeds
+from pipeline.segmentation.kernels_coarse import coarse_fast_ok, coarse_pass
+
+
+def _closing_by_transforms(mh: np.ndarray, rh: float) -> np.ndarray:
+    """closing._close_tube_box's closing as it was: two distance transforms thresholded."""
+    dil = cv2.compare(cv2.distanceTransform(cv2.bitwise_not(mh), cv2.DIST_L2, 3), rh, cv2.CMP_LE)
+    return cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
+
+
+def test_closing_by_the_chamfer_ball_is_the_two_distance_transforms():
+    rng = np.random.default_rng(11)
+    n = 0
+    for trial in range(150):
+        H, W = (int(v) for v in rng.integers(3, 120, 2))
+        p = rng.choice([0.003, 0.02, 0.1, 0.4, 0.8])
+        m = ((rng.random((H, W)) < p) * 255).astype(np.uint8)
+        if trial % 2:  # blobs and gaps of a few pixels (notches), reaching the border
+            m = cv2.dilate(m, np.ones((3, 3), np.uint8))
+        rh = float(rng.uniform(0.5, 12.0))
+        ball = _chamfer_ball(rh)
+        if ball is None:
+            continue
+        n += 1
+        closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, ball)
+        assert np.array_equal(closed, _closing_by_transforms(m, rh)), (trial, rh)
+    assert n > 100
+    # a tube's closing at the chain's scale: a curved band with a notch, 14 half-res px wide
+    m = np.zeros((120, 400), np.uint8)
+    cv2.ellipse(m, (200, 300), (180, 240), 0, 200, 340, 255, 14)
+    m[40:48, 150:170] = 0
+    rh = 0.25 * 28.5
+    assert np.array_equal(
+        cv2.morphologyEx(m, cv2.MORPH_CLOSE, _chamfer_ball(rh)), _closing_by_transforms(m, rh)
+    )
+    assert np.count_nonzero(_closing_by_transforms(m, rh) & ~m)  # the notch was closed
+
+
+def test_chamfer_ball_refuses_a_radius_on_a_chamfer_distance():
+    # a radius equal to an offset's chamfer distance (float32 sums could fall either side)
+    assert _chamfer_ball(2 * CHAMFER_HV) is None
+    assert _chamfer_ball(CHAMFER_DIAG + 3 * CHAMFER_HV) is None
+    ball = _chamfer_ball(2.5)
+    assert ball.shape == (5, 5) and ball[2].all() and not ball[0, 0]  # (2, 2): 2.74 > 2.5
+
+
+def _coarse_reference(region, bc, gain, offset, applied, strong, weak):
+    """core.segment_one's coarse pass as it was (block means, gain/offset, absdiff, growth)."""
+    ic = block_means(np.ascontiguousarray(region), 4)
+    b = bc * np.float32(gain) + np.float32(offset) if applied else bc
+    dc = cv2.absdiff(ic, b)
+    coarse, seeds = grow_seeds(dc, strong, weak)
+    return dc, coarse, seeds
+
+
+def test_coarse_pass_matches_block_means_absdiff_and_growth():
+    rng = np.random.default_rng(12)
+    for trial in range(30):
+        H, W = 4 * int(rng.integers(2, 40)), 4 * int(rng.integers(2, 50))
+        img = rng.integers(0, 256, (H + 8, W + 16), dtype=np.uint8)
+        y0, x0 = 4 * int(rng.integers(0, 3)), 4 * int(rng.integers(0, 5))
+        region = img[y0 : y0 + H, x0 : x0 + W]  # an ROI's view, as the tracking chain's
+        bgc = rng.uniform(0, 255, ((H + 8) // 4, (W + 16) // 4)).astype(np.float32)
+        bc = bgc[y0 // 4 : (y0 + H) // 4, x0 // 4 : (x0 + W) // 4]
+        gain, offset = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-9, 9))
+        applied = bool(trial % 3)
+        strong, weak = (float(v) for v in rng.uniform(20, 140, 2))
+        assert coarse_fast_ok(region, 4)
+        dc, coarse, seeds, n, box = coarse_pass(region, bc, gain, offset, applied, strong, weak)
+        r_dc, r_coarse, r_seeds = _coarse_reference(region, bc, gain, offset, applied, strong, weak)
+        assert np.array_equal(dc, r_dc) and np.array_equal(coarse, r_coarse), trial
+        assert np.array_equal(seeds, r_seeds)
+        assert n == np.count_nonzero(r_coarse)
+        assert box == (cv2.boundingRect(r_coarse.astype(np.uint8)) if n else (0, 0, 0, 0))
+    assert not coarse_fast_ok(np.zeros((8, 10), np.uint8), 4)  # rows not whole words
+    assert not coarse_fast_ok(np.zeros((8, 16), np.uint8)[:, 1:13], 4)  # misaligned
