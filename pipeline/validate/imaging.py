@@ -18,7 +18,10 @@ into ``OUT/runs/<condition>``. From each run's results.csv (estimator ``vision``
   ``tip_cov_{xx,xy,xz,yy,yz,zz}_m2`` or ``tip_std_{x,y,z}_{m,mm}`` columns if present, else n/a;
 * under calibration error, the bound a perfect method reaches (issue 13, item 6): the true tip
   projected through the true rig (``truth/rig_true.yaml``, where the images came from) and
-  triangulated with the nominal rig (the recording's, perturbed), and our error against it.
+  triangulated with the nominal rig (the recording's, perturbed), and our error against it;
+  and, since one rig for every frame makes the coverage 0 or 100 % by one draw's chance, the
+  coverage, NEES and bound over a rig drawn for every frame from the covariance the rig file
+  states (:mod:`pipeline.validate.imaging_draws`): the condition's coverage.
 
 Writes ``OUT/results.json`` and ``OUT/report.md`` (atomically) and returns the results.
 """
