@@ -523,6 +523,57 @@ def _coverage_cell(r: dict) -> str:
     return cell if iv is None else cell + f" ({100 * iv[0]:.0f}-{100 * iv[1]:.0f})"
 
 
+def coverage_target_chance(frames: int) -> float:
+    """The probability that an exactly honest covariance meets the coverage target over
+    ``frames`` independent frames: each frame inside its 95 % ellipsoid with probability
+    0.95, the count binomial. Frames of one smooth sequence are correlated, which spreads the
+    count further, so this is the most the target can be expected to hold."""
+    from scipy.stats import binom
+
+    lo, hi = COVERAGE_TARGET
+    n = int(frames)
+    k_lo, k_hi = math.ceil(lo * n - 1e-9), math.floor(hi * n + 1e-9)
+    if k_hi < k_lo:
+        return 0.0
+    return float(binom.cdf(k_hi, n, 0.95) - binom.cdf(k_lo - 1, n, 0.95))
+
+
+def same_errors(conds: dict, tol_mm: float = 1e-3) -> list[list[str]]:
+    """Groups (2 or more) of conditions whose tip errors agree frame by frame within
+    ``tol_mm`` (e.g. a sensor noise too small to move a mask's edge): one trial of the
+    coverage between them, not several."""
+    errs = {n: np.asarray(r["errors_mm"], float) for n, r in conds.items() if r.get("errors_mm")}
+    groups: list[list[str]] = []
+    for n, e in errs.items():
+        for g in groups:
+            f = errs[g[0]]
+            if f.shape == e.shape and np.all(np.isfinite(e) == np.isfinite(f)):
+                ok = np.isfinite(e)
+                if np.all(np.abs(e[ok] - f[ok]) <= tol_mm):
+                    g.append(n)
+                    break
+        else:
+            groups.append([n])
+    return [g for g in groups if len(g) > 1]
+
+
+def _coverage_chance(doc: dict) -> str:
+    frames = doc["frames"]
+    p = coverage_target_chance(frames)
+    text = (
+        f"An honest covariance meets it over {frames} independent frames with probability "
+        f"{100 * p:.0f} % (binomial; in {100 * 0.95**frames:.0f} % of such conditions all "
+        "frames are inside)."
+    )
+    groups = same_errors(doc["conditions"])
+    if groups:
+        text += (
+            " Conditions whose tip errors agree frame by frame within 1 um pass or fail "
+            "together (one trial): " + "; ".join(", ".join(g) for g in groups) + "."
+        )
+    return text
+
+
 def _draws_lines(draws: dict) -> list[str]:
     lines = [
         "",
@@ -618,7 +669,8 @@ def report_markdown(doc: dict) -> str:
         f"- calibration error: at most {CALIBRATION_RATIO_TARGET}x the perfect method's RMS.",
         f"- no silent error over 0.5 mm; at most {100 * DROPPED_TARGET:.0f} % of the frames "
         "where the catheter is fully in view dropped; 95 % coverage in "
-        f"{100 * COVERAGE_TARGET[0]:.0f}-{100 * COVERAGE_TARGET[1]:.0f} %.",
+        f"{100 * COVERAGE_TARGET[0]:.0f}-{100 * COVERAGE_TARGET[1]:.0f} %. "
+        + _coverage_chance(doc),
         "",
         "## Conditions",
         "",

@@ -99,3 +99,28 @@ def test_stated_covariance_predicts_the_draws_error():
     v = np.asarray(v)
     assert abs(v.mean() - 3.0) < 0.5, v.mean()
     assert 0.91 <= np.mean(v <= CHI2_3_95) <= 0.99, np.mean(v <= CHI2_3_95)
+
+
+def test_coverage_target_chance_is_binomial():
+    """36-39 of 40 frames inside: sum of C(40, k) 0.95^k 0.05^(40-k), by hand; no count of 3
+    frames lies in 90-98 %."""
+    from math import comb
+
+    from pipeline.validate.imaging import coverage_target_chance
+
+    want = sum(comb(40, k) * 0.95**k * 0.05 ** (40 - k) for k in range(36, 40))
+    assert coverage_target_chance(40) == pytest.approx(want, rel=1e-9)
+    assert coverage_target_chance(3) == 0.0
+
+
+def test_same_errors_groups_conditions_frame_by_frame():
+    from pipeline.validate.imaging import same_errors
+
+    conds = {
+        "a": {"errors_mm": [0.0050, 0.0060, float("nan")]},
+        "b": {"errors_mm": [0.0055, 0.0052, float("nan")]},
+        "c": {"errors_mm": [0.0050, 0.0080, float("nan")]},  # 2 um off in frame 1
+        "d": {"errors_mm": [0.0050, 0.0060, 0.1]},  # tracked where a was not
+        "e": {"crashed": "x"},
+    }
+    assert same_errors(conds) == [["a", "b"]]
