@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from pipeline.segmentation.kernels import _label_areas
+from pipeline.segmentation.kernels_bits import MAX_REACH, close_bits
 
 XYWH = tuple[int, int, int, int]  # x, y, width, height (pixels: cv2.boundingRect's)
 
@@ -67,6 +68,11 @@ def _chamfer_ball(radius: float) -> np.ndarray | None:
     return ker
 
 
+def _half_widths(ball: np.ndarray) -> np.ndarray:
+    """The half width of each row of a symmetric ball (int64, top to bottom)."""
+    return (ball.sum(axis=1).astype(np.int64) - 1) // 2
+
+
 def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     """Fill the silhouette's notches of a tube's size, in place: its concavities narrower
     than ``2 r`` (a Euclidean closing by a disc of radius r, from two distance transforms, on
@@ -80,16 +86,19 @@ def _close_tube_box(sub8: np.ndarray, fillable, r: float) -> bool:
     size_h = (-(-sub8.shape[1] // 2), -(-sub8.shape[0] // 2))
     mh = cv2.compare(cv2.resize(sub8, size_h, interpolation=cv2.INTER_AREA), 127, cv2.CMP_GT)
     rh = 0.5 * r
-    not_mh = cv2.bitwise_not(mh)
     ball = _chamfer_ball(rh)
-    if ball is not None:  # the same closing by one morphology call (_chamfer_ball: why)
-        closed = cv2.morphologyEx(mh, cv2.MORPH_CLOSE, ball)
+    if ball is not None and (ball.shape[0] // 2) <= MAX_REACH:
+        # the same closing by the ball (_chamfer_ball: why), on bit-packed rows
+        # (kernels_bits: cv2.morphologyEx's bits at a fraction of its time), and the gap
+        gap_h, n_gap = close_bits(mh, _half_widths(ball))
     else:
+        not_mh = cv2.bitwise_not(mh)
         dil = cv2.compare(cv2.distanceTransform(not_mh, cv2.DIST_L2, 3), rh, cv2.CMP_LE)
         closed = cv2.compare(cv2.distanceTransform(dil, cv2.DIST_L2, 3), rh, cv2.CMP_GT)
-    gap_h = cv2.bitwise_and(closed, not_mh)
+        gap_h = cv2.bitwise_and(closed, not_mh)
+        n_gap = cv2.countNonZero(gap_h)
     least_h = 0.125 * (2 * r) ** 2  # the least area, in half-resolution pixels
-    if cv2.countNonZero(gap_h) < least_h:
+    if n_gap < least_h:
         return False
     nh, lh = cv2.connectedComponentsWithAlgorithm(gap_h, 8, cv2.CV_32S, cv2.CCL_BBDT)
     big = np.flatnonzero(_label_areas(lh, nh)[1:] >= least_h) + 1

@@ -19,7 +19,8 @@ from pipeline.segmentation.kernels import _lane_sums4
 
 def coarse_fast_ok(region: np.ndarray, f: int) -> bool:
     """Whether :func:`coarse_pass` applies: f = 4, a grey uint8 region whose rows are whole
-    32-bit words (contiguous along x, a multiple of 4 wide, 4-byte aligned), little-endian."""
+    32-bit words (contiguous along x, a multiple of 4 wide), little-endian. Alignment is not
+    needed (x86 loads words anywhere; the fast store's frames are views at any offset)."""
     return (
         f == 4
         and region.dtype == np.uint8
@@ -27,8 +28,6 @@ def coarse_fast_ok(region: np.ndarray, f: int) -> bool:
         and region.shape[1] % 4 == 0
         and region.shape[0] >= 4
         and region.strides[1] == 1
-        and region.strides[0] % 4 == 0
-        and region.ctypes.data % 4 == 0
         and sys.byteorder == "little"
     )
 
@@ -40,7 +39,11 @@ def coarse_pass(region, bc, gain: float, offset: float, applied: bool, strong, w
     is when not ``applied``), coarse = the blocks above ``weak`` 8-connected to one above
     ``strong`` (kernels.grow_seeds)."""
     Hc, Wc = region.shape[0] // 4, region.shape[1] // 4
-    words = region[: 4 * Hc].view(np.uint32)
+    # an ROI's view copied (as block_means does): the kernel's loops vectorise only over
+    # C-ordered rows (~2x faster on a tracked box than on the strided view)
+    region = np.ascontiguousarray(region[: 4 * Hc])
+    bc = np.ascontiguousarray(bc)
+    words = region.view(np.uint32)
     dc = np.empty((Hc, Wc), np.float32)
     idx = np.empty(max(Hc * Wc, 1), np.int32)  # NumPy's: see kernels._grow_seeds
     g, o = (gain, offset) if applied else (1.0, 0.0)  # x 1 + 0 is x in float32
@@ -66,7 +69,8 @@ def _coarse_diff4(words, bc, gain, offset, strong, weak, dc, idx, acc):
         brow, drow = bc[i], dc[i]
         for j in range(Wc):
             t = acc[j]
-            v = abs(np.float32((t & lo16) + (t >> s16)) * inv - (brow[j] * g32 + o32))
+            # (via int32: the sum is below 2^16, and AVX2 converts only signed words)
+            v = abs(np.float32(np.int32((t & lo16) + (t >> s16))) * inv - (brow[j] * g32 + o32))
             drow[j] = v
         for j in range(Wc):  # the seeds (few): a loop of their own, the one above vectorises
             v = drow[j]
@@ -105,3 +109,35 @@ def _grow_from(d, weak, idx, n_seed, out, stack):
                         stack[top] = yy * W + xx
                         top += 1
     return n, x0, y0, x1, y1
+
+
+# ---------------------------------------------------------------------------------------------
+# the frame statistics' residuals (stats.frame_stats), compiled: ``ci - (a cb + b)`` of the
+# block means and ``img[rows, ::8] - (a bb + b)`` of the pixel sample in float32 (a and b cast
+# to float32, as NumPy 2 casts a Python float against a float32 array), written into NumPy's
+# arrays. Why: the gather, the two expressions and their copies were ~8 NumPy calls an image
+# (~40 us), in both modes (the bands span the image whatever the ROI).
+
+
+def band_residuals(img, rows, ci, cb, bb, a: float, b: float):
+    """(block-mean residuals, pixel residuals), float32, flat in raster order."""
+    rc = np.empty(ci.size, np.float32)
+    rp = np.empty(bb.size, np.float32)
+    _band_residuals(img, rows, ci, cb, bb, a, b, rc, rp)
+    return rc, rp
+
+
+@njit(cache=True, nogil=True)
+def _band_residuals(img, rows, ci, cb, bb, a, b, rc, rp):
+    a32, b32 = np.float32(a), np.float32(b)
+    k = 0
+    for i in range(ci.shape[0]):
+        for j in range(ci.shape[1]):
+            rc[k] = ci[i, j] - (a32 * cb[i, j] + b32)
+            k += 1
+    k = 0
+    for i in range(rows.shape[0]):
+        row = img[rows[i]]
+        for j in range(bb.shape[1]):
+            rp[k] = np.float32(row[8 * j]) - (a32 * bb[i, j] + b32)
+            k += 1

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from pipeline.segmentation.kernels import block_means, robust_gain_kernel, robust_sigma_kernel
+from pipeline.segmentation.kernels_coarse import band_residuals
 
 MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): a Gaussian's sigma from its MAD
 QUANT = 8.0  # residuals are histogrammed in 1/8 DN bins for their median and MAD
@@ -120,10 +121,12 @@ def frame_stats(
         a, b = _robust_gain(ci[:, ::4].ravel(), cb[:, ::4].ravel())
         if not (1 / max_gain_change <= a <= max_gain_change and abs(b) <= max_offset_dn):
             a, b, fit_gain = 1.0, 0.0, False
-    _, s_block = robust_location_sigma(ci - (a * cb + b))
-    # per pixel: two rows of each sampled block row, every eighth column (~18 k pixels)
-    bi = img[_pixel_rows(img.shape[0], f, step), ::8].astype(np.float32)
-    _, s_px = robust_location_sigma(bi - (a * bb + b))
+    # per pixel: two rows of each sampled block row, every eighth column (~18 k pixels); the
+    # residuals of both samples in one compiled pass (kernels_coarse.band_residuals: the
+    # NumPy expressions' float32 bits)
+    rc, rp = band_residuals(img, _pixel_rows(img.shape[0], f, step), ci, cb, bb, a, b)
+    _, s_block = robust_location_sigma(rc)
+    _, s_px = robust_location_sigma(rp)
     return FrameStats(a, b, fit_gain, s_px, s_block, f)
 
 

@@ -66,7 +66,9 @@ def test_coarse_pass_matches_block_means_absdiff_and_growth():
     rng = np.random.default_rng(12)
     for trial in range(30):
         H, W = 4 * int(rng.integers(2, 40)), 4 * int(rng.integers(2, 50))
-        img = rng.integers(0, 256, (H + 8, W + 16), dtype=np.uint8)
+        # at any byte offset, as the fast store's frames (views into the decoded buffer)
+        buf = rng.integers(0, 256, (H + 8) * (W + 16) + 3, dtype=np.uint8)
+        img = buf[trial % 4 :][: (H + 8) * (W + 16)].reshape(H + 8, W + 16)
         y0, x0 = 4 * int(rng.integers(0, 3)), 4 * int(rng.integers(0, 5))
         region = img[y0 : y0 + H, x0 : x0 + W]  # an ROI's view, as the tracking chain's
         bgc = rng.uniform(0, 255, ((H + 8) // 4, (W + 16) // 4)).astype(np.float32)
@@ -82,4 +84,63 @@ def test_coarse_pass_matches_block_means_absdiff_and_growth():
         assert n == np.count_nonzero(r_coarse)
         assert box == (cv2.boundingRect(r_coarse.astype(np.uint8)) if n else (0, 0, 0, 0))
     assert not coarse_fast_ok(np.zeros((8, 10), np.uint8), 4)  # rows not whole words
-    assert not coarse_fast_ok(np.zeros((8, 16), np.uint8)[:, 1:13], 4)  # misaligned
+    assert not coarse_fast_ok(np.zeros((8, 16), np.uint8)[:, ::2], 4)  # not contiguous in x
+
+
+def _frame_stats_reference(img, bands, f, step, fit_gain, max_gain, max_offset):
+    """stats.frame_stats as it was (NumPy residuals)."""
+    from pipeline.segmentation.stats import _pixel_rows, _robust_gain, robust_location_sigma
+
+    bb, cb = bands
+    ci = block_means(img, f, step)
+    a, b = 1.0, 0.0
+    if fit_gain:
+        a, b = _robust_gain(ci[:, ::4].ravel(), cb[:, ::4].ravel())
+        if not (1 / max_gain <= a <= max_gain and abs(b) <= max_offset):
+            a, b, fit_gain = 1.0, 0.0, False
+    _, s_block = robust_location_sigma(ci - (a * cb + b))
+    bi = img[_pixel_rows(img.shape[0], f, step), ::8].astype(np.float32)
+    _, s_px = robust_location_sigma(bi - (a * bb + b))
+    return a, b, fit_gain, s_px, s_block
+
+
+def test_frame_stats_residuals_match_the_numpy_expressions():
+    from pipeline.segmentation.stats import background_bands, frame_stats
+
+    rng = np.random.default_rng(13)
+    for trial in range(12):
+        H, W = 8 * int(rng.integers(12, 40)), 8 * int(rng.integers(8, 30)) + 4 * (trial % 2)
+        bg = cv2.GaussianBlur(rng.integers(40, 220, (H, W), dtype=np.uint8), (0, 0), 3)
+        gain, off = rng.uniform(0.9, 1.1), rng.uniform(-6, 6)
+        img = np.clip(bg * gain + off + rng.normal(0, rng.uniform(0.5, 5), (H, W)), 0, 255)
+        img = img.astype(np.uint8)
+        img[H // 3 : H // 3 + 12, :] = 30  # a dark band (the catheter): outliers
+        step = int(rng.integers(1, 9))
+        bands = background_bands(bg, 4, step)
+        fit = bool(trial % 3)
+        st = frame_stats(img, bands, 4, step, fit, 1.5, 40.0)
+        ref = _frame_stats_reference(img, bands, 4, step, fit, 1.5, 40.0)
+        assert (st.gain, st.offset_dn, st.applied, st.sigma_dn, st.sigma_block_dn) == ref
+
+
+def test_closing_on_packed_rows_is_opencvs_closing_by_the_ball():
+    from pipeline.segmentation.closing import _half_widths
+    from pipeline.segmentation.kernels_bits import close_bits
+
+    rng = np.random.default_rng(14)
+    n_gaps = 0
+    for trial in range(120):
+        H, W = int(rng.integers(1, 90)), int(rng.integers(1, 300))  # across word boundaries
+        p = rng.choice([0.003, 0.02, 0.1, 0.4, 0.8, 1.0])
+        m = ((rng.random((H, W)) < p) * 255).astype(np.uint8)
+        if trial % 2:
+            m = cv2.dilate(m, np.ones((3, 3), np.uint8))
+        ball = _chamfer_ball(float(rng.uniform(0.6, 20.0)))
+        if ball is None:
+            continue
+        gap, n = close_bits(m, _half_widths(ball))
+        ref = cv2.bitwise_and(cv2.morphologyEx(m, cv2.MORPH_CLOSE, ball), cv2.bitwise_not(m))
+        assert np.array_equal(gap > 0, ref > 0), (trial, H, W)
+        assert n == cv2.countNonZero(ref)
+        n_gaps += n > 0
+    assert n_gaps > 50
