@@ -471,6 +471,12 @@ class QualityConfig(_Section):
     degraded_inflation: float = Field(
         3.0, ge=1, description="a degraded frame's vision noise is inflated by this factor"
     )
+    tip_reach_m: float = Field(
+        0.5e-3,
+        gt=0,
+        description="a tip whose 95 % ellipsoid (its covariance) reaches farther than this "
+        "degrades the frame (issue 13's silent-error bound: 0.5 mm)",
+    )
     min_cnr: float = Field(
         5.0,
         ge=0,

@@ -9,7 +9,12 @@ tracked frame is checked against what is known independently of the fit:
   on the mask (``on_mask``), and the mask must be explained by the shape's tube
   (``unexplained``: mask pixels farther than the tube's image radius plus a margin);
 * what the refinements from the silhouettes said: a refused refinement, or views that do not
-  agree, leave a less certain frame.
+  agree, leave a less certain frame;
+* the tip's own covariance (:func:`with_uncertainty`): a frame whose tip may, by its 95 %
+  ellipsoid, be farther off than ``[quality] tip_reach_m`` (views that disagree, a cap whose
+  position along the axis the outline leaves open) is not ``ok`` whatever else it passes.
+  The rig's stated calibration uncertainty is left out of this: it is the same in every frame
+  (``check_tip_reach_rig_mm`` reports it).
 
 A failed check makes the frame ``suspect`` (observers reject it, a controller must not act on
 it). A refused refinement, a mask that holds more than the shape explains (a tool, a shadow)
@@ -145,6 +150,43 @@ def assess(
     return Assessment("ok", (), metrics)
 
 
+# chi^2 with 3 degrees of freedom at 0.95: the 95 % ellipsoid of a 3-D Gaussian is
+# x^T C^-1 x <= 7.81, its longest semi-axis sqrt(7.81 lambda_max(C))
+_CHI2_3_95 = 7.814727903251178
+
+
+def tip_reach_m(cov_m2: np.ndarray | None) -> float:
+    """The longest semi-axis (m) of the tip's 95 % ellipsoid: how far its covariance (3, 3) m^2
+    says the tip may be off in the worst direction (NaN without a covariance)."""
+    if cov_m2 is None:
+        return float("nan")
+    lam = float(np.linalg.eigvalsh(np.asarray(cov_m2, dtype=np.float64))[-1])
+    return float(np.sqrt(_CHI2_3_95 * max(lam, 0.0)))
+
+
+def with_uncertainty(
+    judged: Assessment, cov_m2: np.ndarray | None, config: QualityConfig
+) -> Assessment:
+    """``judged`` with the tip's uncertainty checked: a tip whose 95 % ellipsoid reaches
+    farther than ``config.tip_reach_m`` is ``degraded`` (an ``ok`` frame) or says so (any
+    other). Why: a frame can pass every image check and still be far off, when the rig's
+    views' disagreement or a cap the outline leaves free along its axis makes the tip this
+    uncertain; an ``ok`` with a covariance of half a millimetre would be a confident
+    claim the covariance itself does not make (issue 13: a doubtful frame says so). The
+    caller passes the frame's own covariance (pipeline/vision.py: the rig's calibration share
+    taken out)."""
+    reach = tip_reach_m(cov_m2)
+    metrics = {**judged.metrics, "tip_reach_mm": reach * 1e3}
+    if not np.isfinite(reach) or reach <= config.tip_reach_m:
+        return Assessment(judged.quality, judged.reasons, metrics)
+    why = (
+        f"tip uncertain: its 95 % ellipsoid reaches {reach * 1e3:.2f} mm "
+        f"(> {config.tip_reach_m * 1e3:.2g} mm)"
+    )
+    quality = "degraded" if judged.quality == "ok" else judged.quality
+    return Assessment(quality, (*judged.reasons, why), metrics)
+
+
 def reprojection(
     centerline_world: np.ndarray,
     catheter: Catheter,
@@ -263,4 +305,4 @@ def _resample(C: np.ndarray, step_m: float) -> np.ndarray:
     return np.stack([np.interp(t, s, C[:, k]) for k in range(3)], axis=1)
 
 
-__all__ = ["Assessment", "assess", "mask_box", "reprojection"]
+__all__ = ["Assessment", "assess", "mask_box", "reprojection", "tip_reach_m", "with_uncertainty"]

@@ -115,6 +115,9 @@ class TipRefinement:
     converged: bool = False
     iterations: int = 0
     cov_world_m2: np.ndarray | None = None
+    # the part of cov_world_m2 that the rig's stated calibration uncertainty adds (None where
+    # the rig states none): common to every frame, so a frame's own doubt is the rest
+    cov_calibration_world_m2: np.ndarray | None = None
     noise_px: Mapping[str, float] = field(default_factory=dict)
     disagreement_px: Mapping[str, float] = field(default_factory=dict)
     misfit_px: Mapping[str, float] = field(default_factory=dict)
@@ -427,7 +430,10 @@ def refine_tip(
         )
     counts = {n: int(last[n].size) for n in names}
     wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
-    cov5 = _covariance(lin, wts, names, cameras, t, length, fit_dilation, residuals=last)
+    parts: dict[str, np.ndarray] = {}
+    cov5 = _covariance(
+        lin, wts, names, cameras, t, length, fit_dilation, residuals=last, parts=parts
+    )
     # views that disagree beyond what the outline's noise explains (a calibration error): the
     # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
     # its axis and length too, which can move the tip by several times what the error does to
@@ -450,6 +456,9 @@ def refine_tip(
         converged=converged,
         iterations=it,
         cov_world_m2=cov5[:3, :3].copy(),
+        cov_calibration_world_m2=(
+            parts["calibration"][:3, :3].copy() if "calibration" in parts else None
+        ),
         noise_px=noise,
         disagreement_px=shift_px,
         misfit_px=shape_rms,
@@ -662,7 +671,7 @@ def _point_variance(r_ordered: np.ndarray) -> float:
 
 
 def _covariance(
-    lin, wts, names, cameras, tip_world, length, dilation=False, residuals=None
+    lin, wts, names, cameras, tip_world, length, dilation=False, residuals=None, parts=None
 ) -> np.ndarray:
     """Covariance (5, 5) of the pose [t (m), tilts] from the last Gauss-Newton system.
 
@@ -676,7 +685,8 @@ def _covariance(
     not describe (pipeline/uncertainty.py): the systematic misfit, an error correlated over
     the noise window (``_NOISE_WINDOW``) measured from the residuals' lag products, by the sandwich
     ``H^-1 (sum_c w_c^2 sigma_s,c^2 J_c^T K J_c) H^-1``; and each view's common outline offset
-    (a threshold off a blurred edge's middle), unless the fit already has it (``dilation``)."""
+    (a threshold off a blurred edge's middle), unless the fit already has it (``dilation``).
+    ``parts``: a dict that receives the calibration's share (5, 5) as ``"calibration"``."""
     H = np.zeros((5, 5))
     rows = {}
     for n in names:
@@ -702,6 +712,7 @@ def _covariance(
                 [rows[n] for n in names], [wts[n] for n in names],
                 [residuals[n] for n in names], Hinv, D,
             )  # fmt: skip
+    cal = None
     for n in names:
         Sigma = calibration_covariance(cameras[n])
         if Sigma is None:
@@ -709,5 +720,9 @@ def _covariance(
         Jn, nrm = rows[n], lin[n][1]
         G = pixel_calibration_jacobian(cameras[n], tip_world)
         S = Hinv @ (wts[n] * (Jn.T @ nrm)) @ G  # (5, 10)
-        cov += S @ Sigma @ S.T
+        part = S @ Sigma @ S.T
+        cov += part
+        cal = part if cal is None else cal + part
+    if parts is not None and cal is not None:
+        parts["calibration"] = 0.5 * (cal + cal.T)
     return 0.5 * (cov + cov.T)

@@ -29,7 +29,7 @@ from pipeline.filtering import filter_cloud
 from pipeline.fitting import fit_links, linkfit_from_centerline, linkfit_from_joints, with_tip
 from pipeline.logger import Logger, NullLogger
 from pipeline.logger.mcap import as_logged_points
-from pipeline.quality import Assessment, assess, mask_box
+from pipeline.quality import Assessment, assess, mask_box, tip_reach_m, with_uncertainty
 from pipeline.segmentation import BackgroundModel, segment, segment_one, tube_prior
 from pipeline.segmentation.core import SIGMA_FLOOR_DN
 from pipeline.segmentation.stats import grey_u8, mono
@@ -297,11 +297,11 @@ class VisionChain:
         final = fit if ref is None else ref.fit
         with timer("quality"):
             judged = self.assess(final, sil, () if ref is None else ref.reasons)
-        out = _output(frame, sil, carved, filtered, final, ref, timer, judged, self._length_ref())
+        out = self._output(frame, sil, carved, filtered, final, ref, timer, judged)
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
-        self._remember(out, sil, ref, full=True)
+        self._remember(out, sil, ref, judged, full=True)
         return out, VisionTrace(sil, carved, filtered, fit, ref)
 
     # ------------------------------------------------------------------------- tracking
@@ -343,12 +343,12 @@ class VisionChain:
         if judged.quality != "ok":
             return None  # the full chain judges this frame
         self.log_images(frame, sil, log)
-        out = _output(frame, sil, None, None, ref.fit, ref, timer, judged, self._length_ref())
+        out = self._output(frame, sil, None, None, ref.fit, ref, timer, judged)
         out = replace(out, metrics={**out.metrics, "warm_start": 1.0})
         if keep_images:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
-        self._remember(out, sil, ref, full=False)
+        self._remember(out, sil, ref, judged, full=False)
         return out, VisionTrace(sil, None, None, tr.fit, ref)
 
     def _search_stripe(self, frame: Frame, sil: Silhouettes, backgrounds, tr: _Track) -> bool:
@@ -432,11 +432,29 @@ class VisionChain:
         sigma = min(max(sigma, SIGMA_FLOOR_DN), seg.max_noise_dn)
         return 0.95 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
 
-    def _remember(self, out: VisionOutput, sil, ref, *, full: bool) -> None:
-        """Keep a good frame's shape and boxes for the next frame's warm start."""
+    def _output(self, frame, sil, carved, filtered, fit, ref, timer, judged) -> VisionOutput:
+        """The frame's output, its quality checked against its tip's uncertainty as well."""
+        out = _output(frame, sil, carved, filtered, fit, ref, timer, judged, self._length_ref())
+        cov = out.tip_cov_world_m2
+        if cov is None:
+            return out
+        # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
+        # same in every frame (a bias of the whole run, reported beside it), not this frame's
+        cal = None if ref is None or ref.tip is None else ref.tip.cov_calibration_world_m2
+        final = with_uncertainty(judged, cov if cal is None else cov - cal, self.config.quality)
+        metrics = {**out.metrics, "check_tip_reach_mm": final.metrics["tip_reach_mm"]}
+        if cal is not None:
+            metrics["check_tip_reach_rig_mm"] = 1e3 * tip_reach_m(cal)
+        return replace(out, quality=final.quality, quality_reason=final.reason, metrics=metrics)
+
+    def _remember(self, out: VisionOutput, sil, ref, judged: Assessment, *, full: bool) -> None:
+        """Keep a good frame's shape and boxes for the next frame's warm start. Good: the
+        images' evidence (``judged``) is ``ok``; a tip that is only uncertain (a rig's stated
+        calibration uncertainty: every frame alike) still tracks, as the full chain would
+        give it no better."""
         if not self.config.tracking.warm_start:
             return
-        if out.quality != "ok" or sil is None or ref is None or ref.centerline is None:
+        if judged.quality != "ok" or sil is None or ref is None or ref.centerline is None:
             self._track = None
             return
         m = self.config.tracking.roi_margin_px

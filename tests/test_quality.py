@@ -217,3 +217,42 @@ def test_mask_box_within_a_box_the_mask_is_empty_outside():
         m[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < rng.random() * 0.1
         box = (int(x0), int(y0), int(x1), int(y1))
         assert mask_box(m, within=box) == mask_box(m), box
+
+
+def test_tip_reach_is_the_95_percent_ellipsoids_longest_semi_axis():
+    from scipy.stats import chi2
+
+    from pipeline.quality import tip_reach_m
+
+    rng = np.random.default_rng(3)
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    sd_m = np.array([0.02e-3, 0.05e-3, 0.3e-3])
+    C = R @ np.diag(sd_m**2) @ R.T
+    assert tip_reach_m(C) == pytest.approx(np.sqrt(chi2.ppf(0.95, 3)) * 0.3e-3, rel=1e-9)
+    # the reach bounds 95 % of the errors the covariance describes (more: it is the longest axis)
+    e = rng.multivariate_normal(np.zeros(3), C, size=20000)
+    assert np.mean(np.linalg.norm(e, axis=1) <= tip_reach_m(C)) >= 0.95
+    assert np.isnan(tip_reach_m(None))
+
+
+def test_an_uncertain_tip_degrades_an_ok_frame_and_is_named_on_any_other(scene):
+    from pipeline.quality import Assessment, with_uncertainty
+
+    rec, C, masks = scene
+    cfg = QualityConfig()
+    judged = _judge(rec, C, masks)
+    assert judged.quality == "ok"
+    small = np.diag([1e-5, 1e-5, 0.1e-3]) ** 2  # reach 0.28 mm
+    large = np.diag([1e-5, 1e-5, 0.2e-3]) ** 2  # reach 0.56 mm > 0.5 mm
+    kept = with_uncertainty(judged, small, cfg)
+    assert kept.quality == "ok" and kept.reasons == ()
+    assert kept.metrics["tip_reach_mm"] == pytest.approx(0.2795, abs=1e-4)
+    worse = with_uncertainty(judged, large, cfg)
+    assert worse.quality == "degraded"
+    assert worse.reason == "tip uncertain: its 95 % ellipsoid reaches 0.56 mm (> 0.5 mm)"
+    bad = Assessment("suspect", ("fitted length 40.0 mm",), {})
+    both = with_uncertainty(bad, large, cfg)
+    assert both.quality == "suspect" and both.reasons[0] == "fitted length 40.0 mm"
+    assert len(both.reasons) == 2
+    assert with_uncertainty(judged, None, cfg).quality == "ok"
+    assert with_uncertainty(judged, large, QualityConfig(tip_reach_m=1e-3)).quality == "ok"

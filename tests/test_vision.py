@@ -209,3 +209,36 @@ def test_tip_covariance_grows_by_a_cap_pulled_along_its_axis():
             assert nees_before > 1000 and nees_after < CHI2_3_95
         else:
             assert np.allclose(after, before) and nees_after < CHI2_3_95
+
+
+def test_a_rigs_calibration_uncertainty_is_reported_not_held_against_the_frame():
+    """The rig's stated calibration sigmas enter the tip covariance (the same in every frame)
+    but not the frame's quality: a clean frame stays ok with a rig whose calibration alone
+    lets the tip be ~1 mm off, and says how far (``check_tip_reach_rig_mm``)."""
+    from calibration import Rig
+
+    rec = open_recording(ROOT / "recordings" / "sample")
+    frame = rec.frame(3)
+    plain = VisionChain.from_recording(rec, Config()).process(frame)
+    cams = {
+        n: replace(c, sigma_f_px=5.0, sigma_c_px=5.0, sigma_rot_rad=1e-3, sigma_t_m=2e-4)
+        for n, c in rec.rig.cameras.items()
+    }
+    from pipeline.segmentation.background import BackgroundModel
+
+    cfg = Config()
+    bg = BackgroundModel.from_recording(rec, cfg.segmentation)
+    rig = Rig(cams, rec.rig.provenance)
+    chain = VisionChain.from_config(
+        cfg, rig, rec.catheter, rec.T_world_base, bg, cameras=rec.cameras
+    )
+    v = chain.process(frame)
+    assert plain.quality == v.quality == "ok", v.quality_reason
+    np.testing.assert_array_equal(v.fit.tip_world, plain.fit.tip_world)  # covariance only
+    assert v.metrics["check_tip_reach_rig_mm"] > 0.5
+    assert v.metrics["check_tip_reach_mm"] < 0.5
+    # the covariance carries both: the total's reach is at least the rig's
+    from pipeline.quality import tip_reach_m
+
+    assert 1e3 * tip_reach_m(v.tip_cov_world_m2) >= v.metrics["check_tip_reach_rig_mm"]
+    assert "check_tip_reach_rig_mm" not in plain.metrics
