@@ -26,6 +26,7 @@ from pipeline.segmentation.kernels import (
     nearest_map,
     threshold_near,
 )
+from pipeline.segmentation.kernels_bits import open_close_bits, symmetric_half_widths
 from pipeline.segmentation.kernels_coarse import coarse_fast_ok, coarse_pass
 from pipeline.segmentation.prior import TubePrior
 from pipeline.segmentation.stats import (
@@ -48,6 +49,13 @@ def _kernel(px: int) -> np.ndarray | None:
     return (
         None if px <= 0 else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     )
+
+
+@functools.lru_cache(maxsize=16)
+def _kernel_half_widths(px: int) -> np.ndarray | None:
+    """The rows' half widths of :func:`_kernel` (kernels_bits), None without one."""
+    k = _kernel(px)
+    return None if k is None else symmetric_half_widths(k)
 
 
 def check_fraction(camera: str, n_px: int, total_px: int, cfg: SegmentationConfig) -> None:
@@ -483,10 +491,15 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     cx1, cy1 = min(rx + rw + m, raw.shape[1]), min(ry + rh + m, raw.shape[0])
     rawc = raw[cy0:cy1, cx0:cx1]
     k_open, k_close = _kernel(cfg.open_px), _kernel(cfg.close_px)
-    if k_open is not None:
-        rawc = cv2.morphologyEx(rawc, cv2.MORPH_OPEN, k_open)
-    if k_close is not None:
-        rawc = cv2.morphologyEx(rawc, cv2.MORPH_CLOSE, k_close)
+    hw_open, hw_close = _kernel_half_widths(cfg.open_px), _kernel_half_widths(cfg.close_px)
+    if (k_open is None) == (hw_open is None) and (k_close is None) == (hw_close is None):
+        if k_open is not None or k_close is not None:  # both on bit-packed rows (0/1 out):
+            rawc = open_close_bits(rawc, hw_open, hw_close)  # OpenCV's bits, ~1/3 the time
+    else:
+        if k_open is not None:
+            rawc = cv2.morphologyEx(rawc, cv2.MORPH_OPEN, k_open)
+        if k_close is not None:
+            rawc = cv2.morphologyEx(rawc, cv2.MORPH_CLOSE, k_close)
     # BBDT (block-based decision tree) labels 8-connected components in about half the time
     # of OpenCV's default; the components are the same. Their areas are counted from the
     # labels (compiled): OpenCV's statistics cost five times the labelling itself

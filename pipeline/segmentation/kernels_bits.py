@@ -22,18 +22,66 @@ from numba import njit
 MAX_REACH = 63  # the padding word's bits: the element's half width must stay below
 
 
+def symmetric_half_widths(ker: np.ndarray) -> np.ndarray | None:
+    """The rows' half widths (int64) of a structuring element whose rows are runs centred on
+    its centre column (an ellipse, a chamfer ball, a rectangle), or None."""
+    k = np.asarray(ker) != 0
+    h, w = k.shape
+    if h % 2 == 0 or w % 2 == 0 or not k[h // 2, w // 2]:
+        return None
+    c = w // 2
+    hw = np.empty(h, np.int64)
+    for i in range(h):
+        nz = np.flatnonzero(k[i])
+        if nz.size == 0:
+            return None  # an empty row: no such element here
+        a, b = int(nz[0]), int(nz[-1])
+        if b - a + 1 != nz.size or a + b != 2 * c or c - a > MAX_REACH:
+            return None
+        hw[i] = c - a
+    return hw if np.array_equal(hw, hw[::-1]) else None
+
+
+def _pack(mask: np.ndarray) -> np.ndarray:
+    """(H, W / 64 + 2) uint64 of a uint8 mask (nonzero: set), pixel x at bit x % 64 of word
+    x // 64 + 1 (a word of padding each side)."""
+    h, w = mask.shape
+    nw = -(-w // 64) + 2
+    packed = np.zeros((h, nw * 8), np.uint8)
+    packed[:, 8 : 8 + -(-w // 8)] = np.packbits(mask, axis=1, bitorder="little")
+    return packed.view(np.uint64)
+
+
+def _unpack(bits: np.ndarray, w: int) -> np.ndarray:
+    """uint8 0/1 (H, w) of :func:`_pack`'s layout."""
+    return np.unpackbits(bits.view(np.uint8)[:, 8:], axis=1, count=w, bitorder="little")
+
+
 def close_bits(mask: np.ndarray, half_widths: np.ndarray):
     """(closed AND NOT mask as uint8 0/1, its count) of a uint8 0/255 mask closed by the
     symmetric element of row half widths ``half_widths`` (int64, length 2 n + 1)."""
-    h, w = mask.shape
-    nw = -(-w // 64) + 2  # a padding word each side
-    packed = np.zeros((h, nw * 8), np.uint8)
-    packed[:, 8 : 8 + -(-w // 8)] = np.packbits(mask, axis=1, bitorder="little")
-    bits = packed.view(np.uint64)
-    gap = np.zeros((h, nw), np.uint64)
+    w = mask.shape[1]
+    bits = _pack(mask)
+    gap = np.zeros(bits.shape, np.uint64)
     n = _close_gap(bits, w, half_widths, gap)
-    out = np.unpackbits(gap.view(np.uint8)[:, 8:], axis=1, count=w, bitorder="little")
-    return out, int(n)
+    return _unpack(gap, w), int(n)
+
+
+def open_close_bits(mask: np.ndarray, hw_open: np.ndarray | None, hw_close: np.ndarray | None):
+    """uint8 0/1: cv2.morphologyEx(MORPH_OPEN) by the element of half widths ``hw_open`` and
+    then (MORPH_CLOSE) by ``hw_close`` (either None: skipped) of a uint8 mask."""
+    w = mask.shape[1]
+    bits = _pack(mask)
+    out = np.empty(bits.shape, np.uint64)
+    none = np.zeros(0, np.int64)
+    _open_close(
+        bits,
+        w,
+        none if hw_open is None else hw_open,
+        none if hw_close is None else hw_close,
+        out,
+    )
+    return _unpack(out, w)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -73,29 +121,8 @@ def _along_x(row, widths, hx, y, cur, tmp, use_and):
 
 
 @njit(cache=True, nogil=True)
-def _close_gap(bits, w, hw, gap):
-    H, nw = bits.shape
-    n = hw.shape[0] // 2
-    widths = np.unique(hw)
-    # each row along x by every distinct half width: (widths, H, nw)
-    hx = np.empty((widths.shape[0], H, nw), np.uint64)
-    which = np.empty(hw.shape[0], np.int64)
-    for k in range(hw.shape[0]):
-        which[k] = np.searchsorted(widths, hw[k])
-    tmp = np.empty(nw, np.uint64)
-    cur = np.empty(nw, np.uint64)
-    for y in range(H):
-        _along_x(bits[y], widths, hx, y, cur, tmp, False)
-    dil = np.zeros((H, nw), np.uint64)
-    for y in range(H):
-        for k in range(-n, n + 1):
-            yy = y + k
-            if 0 <= yy < H:
-                src = hx[which[k + n], yy]
-                for q in range(nw):
-                    dil[y, q] |= src[q]
-    # the erosion's border: outside the image is foreground (the padding words and the bits
-    # past the last pixel set)
+def _inside(nw, w):
+    """Per word, the bits of the image's pixels (0 on the padding words)."""
     ones = ~np.uint64(0)
     inside = np.zeros(nw, np.uint64)
     for q in range(1, nw - 1):
@@ -104,24 +131,80 @@ def _close_gap(bits, w, hw, gap):
             inside[q] = ones
         elif lo_bit < w:
             inside[q] = (np.uint64(1) << np.uint64(w - lo_bit)) - np.uint64(1)
+    return inside
+
+
+@njit(cache=True, nogil=True)
+def _morph(src, dst, hw, inside, erode):
+    """dst = src dilated (eroded) by the element of row half widths hw; the border as
+    OpenCV's default: src's bits outside the image are taken as background to a dilation,
+    foreground to an erosion (src is not changed)."""
+    H, nw = src.shape
+    n = hw.shape[0] // 2
+    widths = np.unique(hw)
+    which = np.empty(hw.shape[0], np.int64)
+    for k in range(hw.shape[0]):
+        which[k] = np.searchsorted(widths, hw[k])
+    hx = np.empty((widths.shape[0], H, nw), np.uint64)
+    tmp = np.empty(nw, np.uint64)
+    cur = np.empty(nw, np.uint64)
+    row = np.empty(nw, np.uint64)
     for y in range(H):
         for q in range(nw):
-            dil[y, q] |= ~inside[q]
+            row[q] = (src[y, q] | ~inside[q]) if erode else (src[y, q] & inside[q])
+        _along_x(row, widths, hx, y, cur, tmp, erode)
+    ones = ~np.uint64(0)
     for y in range(H):
-        _along_x(dil[y], widths, hx, y, cur, tmp, True)
+        for q in range(nw):
+            dst[y, q] = ones if erode else np.uint64(0)
+        for k in range(-n, n + 1):
+            yy = y + k
+            if 0 <= yy < H:  # rows outside: background to OR, foreground to AND (skipped)
+                r = hx[which[k + n], yy]
+                if erode:
+                    for q in range(nw):
+                        dst[y, q] &= r[q]
+                else:
+                    for q in range(nw):
+                        dst[y, q] |= r[q]
+
+
+@njit(cache=True, nogil=True)
+def _close_gap(bits, w, hw, gap):
+    H, nw = bits.shape
+    inside = _inside(nw, w)
+    dil = np.empty((H, nw), np.uint64)
+    _morph(bits, dil, hw, inside, False)
+    _morph(dil, gap, hw, inside, True)
     count = 0
     for y in range(H):
         for q in range(nw):
-            gap[y, q] = inside[q] & ~bits[y, q]
-        for k in range(-n, n + 1):
-            yy = y + k
-            if 0 <= yy < H:
-                src = hx[which[k + n], yy]
-                for q in range(nw):
-                    gap[y, q] &= src[q]
-        for q in range(nw):
-            count += _popcount(gap[y, q])
+            g = gap[y, q] & inside[q] & ~bits[y, q]
+            gap[y, q] = g
+            count += _popcount(g)
     return count
+
+
+@njit(cache=True, nogil=True)
+def _open_close(bits, w, hw_open, hw_close, out):
+    H, nw = bits.shape
+    inside = _inside(nw, w)
+    a = bits
+    if hw_open.shape[0]:
+        t = np.empty((H, nw), np.uint64)
+        _morph(a, t, hw_open, inside, True)
+        a2 = np.empty((H, nw), np.uint64)
+        _morph(t, a2, hw_open, inside, False)
+        a = a2
+    if hw_close.shape[0]:
+        t = np.empty((H, nw), np.uint64)
+        _morph(a, t, hw_close, inside, False)
+        a2 = np.empty((H, nw), np.uint64)
+        _morph(t, a2, hw_close, inside, True)
+        a = a2
+    for y in range(H):
+        for q in range(nw):
+            out[y, q] = a[y, q] & inside[q]
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -144,3 +144,21 @@ def test_closing_on_packed_rows_is_opencvs_closing_by_the_ball():
         assert n == cv2.countNonZero(ref)
         n_gaps += n > 0
     assert n_gaps > 50
+
+
+def test_opening_and_closing_on_packed_rows_are_opencvs():
+    from pipeline.segmentation.kernels_bits import open_close_bits, symmetric_half_widths
+
+    rng = np.random.default_rng(15)
+    ell = [cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) for k in (3, 5, 7, 9)]
+    for trial in range(60):
+        H, W = int(rng.integers(1, 70)), int(rng.integers(1, 260))
+        m = ((rng.random((H, W)) < rng.choice([0.05, 0.3, 0.6, 0.9])) * 255).astype(np.uint8)
+        ko, kc = ell[trial % 4], ell[(trial // 4) % 4]
+        ref = cv2.morphologyEx(cv2.morphologyEx(m, cv2.MORPH_OPEN, ko), cv2.MORPH_CLOSE, kc)
+        got = open_close_bits(m, symmetric_half_widths(ko), symmetric_half_widths(kc))
+        assert np.array_equal(got > 0, ref > 0), trial
+        only_close = open_close_bits(m, None, symmetric_half_widths(kc))
+        assert np.array_equal(only_close > 0, cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc) > 0)
+    assert symmetric_half_widths(np.ones((3, 4), np.uint8)) is None  # no centre column
+    assert symmetric_half_widths(np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]])) is None
