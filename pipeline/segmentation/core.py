@@ -20,7 +20,6 @@ from pipeline.segmentation.kernels import (
     count_box_sum,
     grow_seeds,
     half_covered,
-    half_max_cut,
     labels_in_disc,
     median_f32,
     nearest_map,
@@ -28,6 +27,7 @@ from pipeline.segmentation.kernels import (
 )
 from pipeline.segmentation.kernels_bits import open_close_bits, symmetric_half_widths
 from pipeline.segmentation.kernels_coarse import coarse_fast_ok, coarse_pass
+from pipeline.segmentation.kernels_edge import half_max_cut_rows
 from pipeline.segmentation.prior import TubePrior
 from pipeline.segmentation.stats import (
     FrameStats,
@@ -240,6 +240,9 @@ def segment_one(
         weak = max(k_px * sigma_s, cfg.min_weak_dn)
     else:
         weak = weak_c
+    # each row's first and last + 1 set column of the threshold (kernels._threshold_runs
+    # records them as it writes it): the half-maximum cut visits only those spans
+    ext = (np.empty(wy1 - wy0, np.int32), np.empty(wy1 - wy0, np.int32))
     if translucent:
         # the signed difference (the tube's polarity from the coarse foreground): smoothed,
         # |difference| keeps ~0.8 sigma of noise everywhere, ~a third of the contrast
@@ -252,16 +255,16 @@ def segment_one(
     else:
         ic, bgc = img[wy0:wy1, wx0:wx1], bg[wy0:wy1, wx0:wx1]
         d, raw = box_diff(
-            ic, bgc, st.gain, st.offset_dn, st.applied, weak, near, ymap, xmap, s_edge == 0
+            ic, bgc, st.gain, st.offset_dn, st.applied, weak, near, ymap, xmap, s_edge == 0, ext
         )
     if s_edge > 0:
         k = 2 * math.ceil(3 * s_edge) + 1
         ds = cv2.GaussianBlur(d, (k, k), s_edge, borderType=cv2.BORDER_REPLICATE)
-        raw = threshold_near(ds, weak, near, ymap, xmap)
+        raw = threshold_near(ds, weak, near, ymap, xmap, ext)
     else:
         ds = d
         if raw is None:  # a translucent tube not smoothed (translucent_edge_sigma_px = 0)
-            raw = threshold_near(ds, weak, near, ymap, xmap)
+            raw = threshold_near(ds, weak, near, ymap, xmap, ext)
     shape = float("nan")
     if translucent:  # the edge of the chord (translucent.py)
         shape = chord_cut(raw, ds, prior.tube_width_px, s_edge, cfg.translucent_edge_fraction)
@@ -289,9 +292,9 @@ def segment_one(
             if shadow is not None:
                 zone, pc = shadow
                 floor = _floor_in_zone(dsc, zone, ym, xm, hp)
-                half_max_cut(raw, ds, peak, floor, zone, pc, ymap, xmap, True, ya, xa)
+                half_max_cut_rows(raw, ds, peak, floor, zone, pc, ymap, xmap, True, ya, xa, *ext)
             else:
-                half_max_cut(raw, ds, peak, peak, near, dc, ymap, xmap, False, ya, xa)
+                half_max_cut_rows(raw, ds, peak, peak, near, dc, ymap, xmap, False, ya, xa, *ext)
     x0, y0, x1, y1 = wx0, wy0, wx1, wy1
     fillable = None
     if prior is not None and cfg.tube_close_fraction > 0:
@@ -314,9 +317,10 @@ def segment_one(
         rx0, ry0, rx1, ry1 = _clip_box(roi, W, H)
         ix0, iy0, ix1, iy1 = max(x0, rx0), max(y0, ry0), min(x1, rx1), min(y1, ry1)
         if ix1 > ix0 and iy1 > iy0:
-            mask[iy0:iy1, ix0:ix1] = kept[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0] > 0
+            sub = kept[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            np.greater(sub, 0, out=mask[iy0:iy1, ix0:ix1])  # (no temporary of the box)
     else:
-        mask[y0:y1, x0:x1] = kept > 0
+        np.greater(kept, 0, out=mask[y0:y1, x0:x1])
     check_fraction(camera, int(q.pop("_kept_px", 0)), H * W, cfg)
     q.update(
         {
@@ -507,7 +511,8 @@ def _select(raw, ds, origin, image_wh, cfg, prior, thr, d, fillable=None):
     if n <= 1:
         return empty, q
     areas = _label_areas(labels, n)
-    order = [int(k) for k in np.argsort(areas[1:])[::-1] + 1 if areas[k] >= cfg.min_area_px]
+    idx = np.argsort(areas[1:])[::-1] + 1  # (the same order; the test vectorised: a speck's
+    order = idx[areas[idx] >= cfg.min_area_px].tolist()  # label is one of dozens)
     if not order:
         return empty, q
     main, base_found = order[0], float("nan")

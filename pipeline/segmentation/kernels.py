@@ -470,11 +470,12 @@ def median_f32(x):
     return np.median(x)
 
 
-def box_diff(img, bg, gain, offset, applied, weak, near, ymap, xmap, threshold):
+def box_diff(img, bg, gain, offset, applied, weak, near, ymap, xmap, threshold, extents=None):
     """core's |img - (gain bg + offset)| of a grey (H x W) or colour (H x W x 3) crop in
     float32 (the channels' largest), and, when ``threshold`` (no smoothing follows), the
-    pixels above ``weak`` where ``near`` (blocks) allows them (uint8 0/255; else None).
-    Outputs made by NumPy (see _grow_seeds)."""
+    pixels above ``weak`` where ``near`` (blocks) allows them (uint8 0/255; else None), with
+    each row's first and last + 1 set column in ``extents`` (two int32 (H,) arrays; 0, 0: an
+    empty row). Outputs made by NumPy (see _grow_seeds)."""
     H, W = img.shape[0], img.shape[1]
     d = np.empty((H, W), np.float32)
     raw = np.zeros((H, W), np.uint8) if threshold else None  # (else threshold_near's)
@@ -484,7 +485,7 @@ def box_diff(img, bg, gain, offset, applied, weak, near, ymap, xmap, threshold):
     else:
         _box_diff_grey(img, bg, g, o, d)
     if threshold:
-        _threshold_near(d, weak, near, ymap, xmap, raw)
+        _threshold_near(d, weak, near, ymap, xmap, raw, extents)
     return d, raw
 
 
@@ -512,28 +513,32 @@ def _box_diff_colour(img, bg, gain, offset, d):
                 out[x] = max(out[x], v)
 
 
-def threshold_near(ds, weak, near, ymap, xmap):
-    """uint8 0/255: ``ds`` above ``weak`` (float32) where ``near`` (blocks) allows it."""
+def threshold_near(ds, weak, near, ymap, xmap, extents=None):
+    """uint8 0/255: ``ds`` above ``weak`` (float32) where ``near`` (blocks) allows it (and the
+    rows' extents, as box_diff)."""
     raw = np.zeros(ds.shape, np.uint8)
-    _threshold_near(ds, weak, near, ymap, xmap, raw)
+    _threshold_near(ds, weak, near, ymap, xmap, raw, extents)
     return raw
 
 
-def _threshold_near(ds, weak, near, ymap, xmap, raw):
+def _threshold_near(ds, weak, near, ymap, xmap, raw, extents=None):
     """Into ``raw``, block run by block run: the pixels of block j are a run of columns (the
     nearest-neighbour map is monotone), and only the ``near`` blocks' runs are visited. Why:
     a lookup and a branch per pixel cost ~0.7 ms a work box."""
     nb = near.shape[1]
     starts = np.searchsorted(xmap, np.arange(nb + 1)).astype(np.int64)
-    _threshold_runs(ds, np.float32(weak), near, ymap, starts, raw)
+    if extents is None:
+        extents = (np.empty(ds.shape[0], np.int32), np.empty(ds.shape[0], np.int32))
+    _threshold_runs(ds, np.float32(weak), near, ymap, starts, raw, extents[0], extents[1])
 
 
 @njit(cache=True, nogil=True)
-def _threshold_runs(ds, w32, near, ymap, starts, raw):
+def _threshold_runs(ds, w32, near, ymap, starts, raw, lo, hi):
     H = ds.shape[0]
     nb = near.shape[1]
     for y in range(H):
         row, src, out = near[ymap[y]], ds[y], raw[y]
+        first, last = -1, -1
         j = 0
         while j < nb:
             if not row[j]:
@@ -546,7 +551,16 @@ def _threshold_runs(ds, w32, near, ymap, starts, raw):
             seg, dst = src[x0 : starts[k]], out[x0 : starts[k]]
             for x in range(seg.shape[0]):
                 dst[x] = 255 if seg[x] > w32 else 0
+            for x in range(seg.shape[0]):  # the row's extent: from the run's ends (few steps)
+                if dst[x]:
+                    first = x0 + x if first < 0 else first
+                    break
+            for x in range(seg.shape[0] - 1, -1, -1):
+                if dst[x]:
+                    last = x0 + x
+                    break
             j = k
+        lo[y], hi[y] = (first, last + 1) if first >= 0 else (0, 0)
 
 
 @njit(cache=True, nogil=True)

@@ -95,10 +95,13 @@ class FrameStats:
         return self.sigma_block_dn * self.factor / max(self.sigma_dn, 1e-6)
 
 
+@functools.lru_cache(maxsize=32)  # (read-only: a pure function of the image's height)
 def _pixel_rows(H: int, f: int, step: int) -> np.ndarray:
     """The rows of the per-pixel noise sample: two rows (0 and 2) of each sampled block row."""
     r0 = np.arange(0, H // f, step) * f
-    return (r0[:, None] + np.array([0, min(2, f - 1)])).ravel()
+    rows = (r0[:, None] + np.array([0, min(2, f - 1)])).ravel()
+    rows.flags.writeable = False
+    return rows
 
 
 def frame_stats(

@@ -162,3 +162,37 @@ def test_opening_and_closing_on_packed_rows_are_opencvs():
         assert np.array_equal(only_close > 0, cv2.morphologyEx(m, cv2.MORPH_CLOSE, kc) > 0)
     assert symmetric_half_widths(np.ones((3, 4), np.uint8)) is None  # no centre column
     assert symmetric_half_widths(np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]])) is None
+
+
+def test_threshold_extents_and_the_cut_over_them_match_the_whole_box():
+    from pipeline.segmentation.kernels import box_diff, half_max_cut, nearest_map, threshold_near
+    from pipeline.segmentation.kernels_edge import half_max_cut_rows
+
+    rng = np.random.default_rng(16)
+    for trial in range(20):
+        H, W, hb, wb = 64, 88, 16, 22
+        img = rng.integers(0, 256, (H, W), dtype=np.uint8)
+        bg = rng.integers(0, 256, (H, W), dtype=np.uint8)
+        near = (rng.random((hb, wb)) < rng.choice([0.1, 0.4, 0.8])).astype(np.uint8)
+        ymap, xmap = nearest_map(hb, H), nearest_map(wb, W)
+        lo, hi = np.empty(H, np.int32), np.empty(H, np.int32)
+        weak = float(rng.uniform(20, 120))
+        if trial % 2:
+            d, raw = box_diff(img, bg, 0.97, 3.25, True, weak, near, ymap, xmap, True, (lo, hi))
+        else:
+            d, _ = box_diff(img, bg, 0.97, 3.25, True, weak, near, ymap, xmap, False)
+            raw = threshold_near(d, weak, near, ymap, xmap, (lo, hi))
+        for y in range(H):  # the extents: first and last + 1 set column, 0, 0 if none
+            nz = np.flatnonzero(raw[y])
+            assert (lo[y], hi[y]) == ((nz[0], nz[-1] + 1) if nz.size else (0, 0))
+        ya, xa = int(rng.integers(0, 9)), int(rng.integers(0, 9))  # a part of the box
+        peak = cv2.dilate(d[ya:, xa:], np.ones((13, 13), np.uint8))
+        floor = cv2.erode(d[ya:, xa:], np.ones((13, 13), np.uint8))
+        zone = (rng.random((hb, wb)) < 0.5).astype(np.uint8)
+        pc = (rng.random((hb, wb)) * 300).astype(np.float32)
+        for shadow in (True, False):
+            ref, got = raw.copy(), raw.copy()
+            half_max_cut(ref, d, peak, floor, zone, pc, ymap, xmap, shadow, ya, xa)
+            half_max_cut_rows(got, d, peak, floor, zone, pc, ymap, xmap, shadow, ya, xa, lo, hi)
+            assert np.array_equal(got, ref), (trial, shadow)
+            assert trial % 4 or np.count_nonzero(ref) < np.count_nonzero(raw)  # it cut
