@@ -395,11 +395,29 @@ def _shadow_cut(raw, dc_box, f: int, R: int, tube_width_px: float, offset=(0, 0)
         )
     dist = cv2.distanceTransform(raw_c, cv2.DIST_L2, 3)
     wide_c = cv2.compare(dist, 0.65 * tube_width_px / f, cv2.CMP_GT)
-    if not cv2.countNonZero(wide_c):
+    x, y, w, h = cv2.boundingRect(wide_c)
+    if not w:
         return None
     rc = -(-R // f)
     ker = np.ones((2 * rc + 1, 2 * rc + 1), np.uint8)
-    return cv2.dilate(wide_c, ker), cv2.dilate(cv2.blur(dc_box, (3, 3)), ker)
+    # both dilations only on the zone's box (the wide blocks' box grown by rc) and the blur on
+    # that grown by one more block (what the dilation reads there, each 3 x 3 window whole):
+    # the zone is empty outside it, and the peak is read only inside the zone (half_max_cut).
+    # Why: the wide blocks are the magnet's few (~0.05 ms an image on the whole box)
+    Hb, Wb = wide_c.shape
+    zx0, zy0, zx1, zy1 = max(x - rc, 0), max(y - rc, 0), min(x + w + rc, Wb), min(y + h + rc, Hb)
+    zone = np.zeros_like(wide_c)
+    zone[zy0:zy1, zx0:zx1] = cv2.dilate(wide_c[zy0:zy1, zx0:zx1], ker)
+    bx0, by0, bx1, by1 = (
+        max(zx0 - rc - 1, 0),
+        max(zy0 - rc - 1, 0),
+        min(zx1 + rc + 1, Wb),
+        min(zy1 + rc + 1, Hb),
+    )
+    pc = np.empty(dc_box.shape, np.float32)  # (undefined outside the zone)
+    pk = cv2.dilate(cv2.blur(dc_box[by0:by1, bx0:bx1], (3, 3)), ker)
+    pc[zy0:zy1, zx0:zx1] = pk[zy0 - by0 : zy1 - by0, zx0 - bx0 : zx1 - bx0]
+    return zone, pc
 
 
 def _floor_in_zone(ds, zone, ymap, xmap, hp: int) -> np.ndarray:

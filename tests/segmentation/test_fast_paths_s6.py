@@ -196,3 +196,32 @@ def test_threshold_extents_and_the_cut_over_them_match_the_whole_box():
             half_max_cut_rows(got, d, peak, floor, zone, pc, ymap, xmap, shadow, ya, xa, lo, hi)
             assert np.array_equal(got, ref), (trial, shadow)
             assert trial % 4 or np.count_nonzero(ref) < np.count_nonzero(raw)  # it cut
+
+
+def test_shadow_zone_and_its_peak_on_the_zones_box_match_the_whole_box():
+    from pipeline.segmentation.core import _shadow_cut
+
+    rng = np.random.default_rng(17)
+    n_zone = 0
+    for _ in range(30):
+        hb, wb = int(rng.integers(12, 60)), int(rng.integers(12, 80))
+        raw = np.zeros((4 * hb, 4 * wb), np.uint8)
+        for _k in range(int(rng.integers(1, 4))):  # tubes and a wide blob (the magnet)
+            p0 = (int(rng.integers(0, 4 * wb)), int(rng.integers(0, 4 * hb)))
+            p1 = (int(rng.integers(0, 4 * wb)), int(rng.integers(0, 4 * hb)))
+            cv2.line(raw, p0, p1, 255, int(rng.integers(8, 30)))
+        dc = (rng.random((hb, wb)) * 200).astype(np.float32)
+        tw, R = float(rng.uniform(10, 30)), int(rng.integers(8, 40))
+        got = _shadow_cut(raw, dc, 4, R, tw)
+        # the reference: core._shadow_cut's zone and peak on the whole box, as they were
+        raw_c = cv2.compare(cv2.resize(raw, (wb, hb), interpolation=cv2.INTER_AREA), 127, 2)
+        wide = cv2.compare(cv2.distanceTransform(raw_c, cv2.DIST_L2, 3), 0.65 * tw / 4, 2)
+        if not cv2.countNonZero(wide):
+            assert got is None
+            continue
+        ker = np.ones((2 * (-(-R // 4)) + 1,) * 2, np.uint8)
+        zone, pc = cv2.dilate(wide, ker), cv2.dilate(cv2.blur(dc, (3, 3)), ker)
+        assert np.array_equal(got[0], zone)
+        assert np.array_equal(got[1][zone > 0], pc[zone > 0])
+        n_zone += 1
+    assert n_zone > 10
