@@ -309,8 +309,10 @@ def segment_one(
             s2n = sigma * min(1.0, gaussian_noise_gain(s2) * max(st.correlation, 1.0))
             return cv2.compare(d2, float(max(cfg.k_weak * s2n, cfg.min_weak_dn)), cv2.CMP_GT)
 
-    mask = np.zeros((H, W), dtype=bool)
     kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d, fillable)
+    # the full-size mask made only now: clearing its 2.4 MB before _select evicted the work
+    # box's arrays from the cache just before _select read them
+    mask = np.zeros((H, W), dtype=bool)
     if roi is not None:  # the block-aligned box can reach a few pixels past the ROI: only
         # the box's part inside the ROI is written (clearing the mask outside it touched
         # whole rows and columns of the image)
