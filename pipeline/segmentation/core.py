@@ -55,7 +55,10 @@ def _kernel(px: int) -> np.ndarray | None:
 def _kernel_half_widths(px: int) -> np.ndarray | None:
     """The rows' half widths of :func:`_kernel` (kernels_bits), None without one."""
     k = _kernel(px)
-    return None if k is None else symmetric_half_widths(k)
+    hw = None if k is None else symmetric_half_widths(k)
+    if hw is not None:
+        hw.flags.writeable = False  # (shared by the threads' chains)
+    return hw
 
 
 def check_fraction(camera: str, n_px: int, total_px: int, cfg: SegmentationConfig) -> None:
