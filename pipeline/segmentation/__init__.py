@@ -53,7 +53,12 @@ Background difference, with what each image says about itself and what we know b
   (:mod:`.kernels`), each with the same float32 arithmetic as the NumPy/OpenCV steps it
   replaced (tests/segmentation/test_fast_paths.py holds those as references): the masks are
   those of the straightforward chain, bit for bit; the noise sigma differs by ~1e-6 (a float64
-  sum of squares instead of a float32 BLAS dot).
+  sum of squares instead of a float32 BLAS dot). Also compiled, bit for bit
+  (tests/segmentation/test_fast_paths_s6.py): the coarse pass in one pass with the growth from
+  the seeds it lists (:mod:`.kernels_coarse`), the frame statistics' residuals, the opening,
+  closing and tube closing on bit-packed rows (:mod:`.kernels_bits`; the tube closing's two
+  distance transforms are a closing by the 3 x 3 chamfer ball), the half-maximum cut over each
+  row's span of set pixels (:mod:`.kernels_edge`), and the shadow's zone on its own box.
 
 Quality figures per camera in ``Silhouettes.quality`` (:func:`segment` lists the keys): the
 figure in [0, 1] (share of the foreground kept times the contrast margin), the measured noise,
