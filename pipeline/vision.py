@@ -96,6 +96,10 @@ class VisionChain:
         self.cameras = list(self.cameras)
         self._track: _Track | None = None  # the last good frame ([tracking] warm_start)
         self._coarse_bg: dict = {}  # (camera, id, f) -> (background, its block means)
+        # tracked frames' masks: two buffers a camera, lent in turn, each with the box it was
+        # last written in (:meth:`_lend_masks`)
+        self._mask_pool: dict[str, list] = {}
+        self._mask_turn = 0
 
     @classmethod
     def from_config(
@@ -267,15 +271,23 @@ class VisionChain:
         """One frame through every step; a frame the chain cannot use comes back dropped
         with its reason (never raises on bad data). ``keep_images``: the output carries the
         frame's images and masks (``previews``) for a logger elsewhere."""
-        return self.trace(frame, logger, keep_images=keep_images)[0]
+        # the masks may live in lent buffers (a tracked frame's, :meth:`_lend_masks`) only
+        # when nothing outlives the call: no previews, and a logger that keeps nothing
+        lend = not keep_images and (logger is None or isinstance(logger, NullLogger))
+        return self.trace(frame, logger, keep_images=keep_images, _lend=lend)[0]
 
     def trace(
-        self, frame: Frame, logger: Logger | None = None, *, keep_images: bool = False
+        self,
+        frame: Frame,
+        logger: Logger | None = None,
+        *,
+        keep_images: bool = False,
+        _lend: bool = False,
     ) -> tuple[VisionOutput, VisionTrace | None]:
         """:meth:`process` and what flowed between the steps (None for a dropped frame)."""
         log = logger or NullLogger()
         timer = StageTimer()
-        warm = self._warm_start(frame, log, timer, keep_images)
+        warm = self._warm_start(frame, log, timer, keep_images, _lend)
         if warm is not None:
             return warm
         try:
@@ -306,7 +318,9 @@ class VisionChain:
 
     # ------------------------------------------------------------------------- tracking
 
-    def _warm_start(self, frame: Frame, log: Logger, timer: StageTimer, keep_images: bool):
+    def _warm_start(
+        self, frame: Frame, log: Logger, timer: StageTimer, keep_images: bool, lend: bool = False
+    ):
         """The frame refined from the previous frame's shape inside the previous silhouettes'
         boxes ([tracking] warm_start), or None when the full chain must run: no good previous
         frame, the catheter at a box's edge (it moved out), silhouette found outside the
@@ -321,7 +335,10 @@ class VisionChain:
         backgrounds = self.background.for_frame(frame)
         try:
             with timer("segmentation"):
-                sil = segment(frame.images, backgrounds, self.config.segmentation, roi=tr.boxes)
+                out = self._lend_masks(frame, tr.boxes) if lend else None
+                sil = segment(
+                    frame.images, backgrounds, self.config.segmentation, roi=tr.boxes, out=out
+                )
         except ValueError:
             return None
         if any(_touches_box(sil.masks[c], tr.boxes[c]) for c in self.cameras):
@@ -350,6 +367,29 @@ class VisionChain:
             out = replace(out, previews=previews)
         self._remember(out, sil, ref, judged, full=False)
         return out, VisionTrace(sil, None, None, tr.fit, ref)
+
+    def _lend_masks(self, frame: Frame, boxes) -> dict[str, np.ndarray]:
+        """All-False masks for a tracked frame's segmentation, written only inside ``boxes``:
+        each camera's two buffers in turn (so the previous frame's masks stay intact while
+        this one runs), cleared only in the box each was last lent for. A few hundred
+        microseconds a pair less than new full-size masks."""
+        self._mask_turn ^= 1
+        lent = {}
+        for cam in self.cameras:
+            img, box = frame.images.get(cam), boxes.get(cam)
+            if img is None or box is None:
+                continue
+            pool = self._mask_pool.setdefault(cam, [None, None])
+            shape = tuple(np.shape(img)[:2])
+            held = pool[self._mask_turn]
+            if held is None or held[0].shape != shape:
+                buf = np.zeros(shape, dtype=bool)
+            else:
+                buf, (x0, y0, x1, y1) = held
+                buf[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = False
+            pool[self._mask_turn] = (buf, tuple(int(v) for v in box))
+            lent[cam] = buf
+        return lent
 
     def _search_stripe(self, frame: Frame, sil: Silhouettes, backgrounds, tr: _Track) -> bool:
         """Whether this frame's stripe of each image, outside the tracking boxes, holds

@@ -242,3 +242,27 @@ def test_a_rigs_calibration_uncertainty_is_reported_not_held_against_the_frame()
 
     assert 1e3 * tip_reach_m(v.tip_cov_world_m2) >= v.metrics["check_tip_reach_rig_mm"]
     assert "check_tip_reach_rig_mm" not in plain.metrics
+
+
+def test_tracked_frames_masks_in_lent_buffers_equal_new_ones(helix):
+    """A tracked frame's masks written into the chain's two reused buffers a camera (cleared
+    only where they were last written) are the masks new arrays get, frame after frame."""
+    rec = open_recording(helix)
+    cfg = Config()
+    cfg.tracking.warm_start = True
+    cfg.tracking.full_every = 10**6
+    lent, fresh = VisionChain.from_recording(rec, cfg), VisionChain.from_recording(rec, cfg)
+    seen_buffers: set[int] = set()
+    warm = 0
+    for fr in rec:
+        a, ta = lent.trace(fr, _lend=True)
+        b, tb = fresh.trace(fr)
+        assert a.quality == b.quality
+        np.testing.assert_array_equal(a.fit.tip_world, b.fit.tip_world)
+        if a.metrics.get("warm_start"):
+            warm += 1
+            for cam in lent.cameras:
+                seen_buffers.add(id(ta.silhouettes.masks[cam]))
+                np.testing.assert_array_equal(ta.silhouettes.masks[cam], tb.silhouettes.masks[cam])
+    assert warm >= len(rec) - 2
+    assert len(seen_buffers) == 2 * len(lent.cameras)  # two buffers a camera, in turn

@@ -99,10 +99,13 @@ def segment_one(
     *,
     prior: TubePrior | None = None,
     roi: Box | None = None,
+    out: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """The silhouette (bool H x W) of one camera image and its quality figures (keys without
     the camera: ``quality``, ``noise_dn``, ``cnr``, ``touches_border``, ``length_fraction``,
-    ``base_found``, ``gain``, ``offset_dn``; see :func:`segment`)."""
+    ``base_found``, ``gain``, ``offset_dn``; see :func:`segment`). ``out``: with ``roi``, an
+    all-False bool H x W array the mask may be written into (only inside the ROI) instead of a
+    new one (see :func:`segment`)."""
     cfg = config
     img = grey_u8(image, f"camera {camera!r}")
     H, W = img.shape[:2]
@@ -315,7 +318,8 @@ def segment_one(
     kept, q = _select(raw, ds, (x0, y0), (W, H), cfg, prior, weak, d, fillable)
     # the full-size mask made only now: clearing its 2.4 MB before _select evicted the work
     # box's arrays from the cache just before _select read them
-    mask = np.zeros((H, W), dtype=bool)
+    use_out = roi is not None and out is not None and out.shape == (H, W) and out.dtype == bool
+    mask = out if use_out else np.zeros((H, W), dtype=bool)
     if roi is not None:  # the block-aligned box can reach a few pixels past the ROI: only
         # the box's part inside the ROI is written (clearing the mask outside it touched
         # whole rows and columns of the image)
@@ -623,6 +627,7 @@ def segment(
     *,
     priors: Mapping[str, TubePrior] | None = None,
     roi: Mapping[str, Box | None] | None = None,
+    out: Mapping[str, np.ndarray] | None = None,
 ) -> Silhouettes:
     """Silhouettes of every camera's image. Raises ValueError naming the camera on bad input.
 
@@ -635,6 +640,10 @@ def segment(
     of view), ``cam_gain``, ``cam_offset_dn``, ``cam_edge_sigma_px``, ``cam_translucent``
     (0/1: the translucent tube's edge, segmentation/translucent.py), ``cam_profile_shape``
     (its measured cross-section: ~0.6 a chord, ~0.8 a step; NaN off that path).
+    ``out`` (camera -> bool H x W, all False): with ``roi``, masks are written into these
+    (inside the ROI only) instead of new arrays. Why: a tracked frame's mask is a few % of the
+    image, and a new 2.4 MB mask cost ~0.15 ms a camera to clear; the caller keeps the buffers
+    and clears only the box it last lent (pipeline/vision.py).
 
     Example::
 
@@ -650,7 +659,10 @@ def segment(
     for cam, img in images.items():
         prior = None if priors is None else priors.get(cam)
         box = None if roi is None else roi.get(cam)
-        masks[cam], q = segment_one(img, backgrounds.get(cam), cfg, cam, prior=prior, roi=box)
+        buf = None if out is None else out.get(cam)
+        masks[cam], q = segment_one(
+            img, backgrounds.get(cam), cfg, cam, prior=prior, roi=box, out=buf
+        )
         quality[cam] = q.pop("quality")
         quality.update({f"{cam}_{k}": float(v) for k, v in q.items()})
     return Silhouettes(masks=masks, quality=quality)
