@@ -1,5 +1,6 @@
-"""This session's fast paths of the segmentation against the OpenCV/NumPy chains they replace
-(written out here as they were): the same bits."""
+"""The bit-packed morphology (kernels_bits), the one-pass coarse search (kernels_coarse), the
+half-maximum cut over row spans (kernels_edge) and the chamfer-ball closing against the
+OpenCV/NumPy chains they replace (written out here as they were): the same bits."""
 
 from __future__ import annotations
 
