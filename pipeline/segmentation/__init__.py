@@ -54,7 +54,7 @@ Background difference, with what each image says about itself and what we know b
   replaced (tests/segmentation/test_fast_paths.py holds those as references): the masks are
   those of the straightforward chain, bit for bit; the noise sigma differs by ~1e-6 (a float64
   sum of squares instead of a float32 BLAS dot). Also compiled, bit for bit
-  (tests/segmentation/test_fast_paths_s6.py): the coarse pass in one pass with the growth from
+  (tests/segmentation/test_kernels_bits_coarse_edge.py): the coarse pass in one pass with the growth from
   the seeds it lists (:mod:`.kernels_coarse`), the frame statistics' residuals, the opening,
   closing and tube closing on bit-packed rows (:mod:`.kernels_bits`; the tube closing's two
   distance transforms are a closing by the 3 x 3 chamfer ball), the half-maximum cut over each

@@ -1,6 +1,6 @@
 """A binary closing by a symmetric structuring element on bit-packed rows (64 pixels a word),
 for closing._close_tube_box: cv2.morphologyEx(mask, MORPH_CLOSE, ball) bit for bit (the
-reference in tests/segmentation/test_fast_paths_s6.py).
+reference in tests/segmentation/test_kernels_bits_coarse_edge.py).
 
 The element is given by its rows' half widths ``w[dy]`` (dy = -n..n, symmetric): a dilation
 is, per output row, the OR over dy of row ``y + dy`` dilated along x by ``w[dy]``; an erosion
