@@ -71,6 +71,7 @@ from pipeline.refine_kernels import (
     rim_world_nb,
 )
 from pipeline.tip_kernels import cracks_words_nb, similarity_part_nb, tip_gauss_newton_nb
+from pipeline.tip_views import refit_with_view_shifts, shift_prior_px2
 from pipeline.types import Catheter, LinkFit
 from pipeline.uncertainty import (
     calibration_covariance,
@@ -123,6 +124,9 @@ class TipRefinement:
     misfit_px: Mapping[str, float] = field(default_factory=dict)
     triangulated: bool = False
     dilation_px: Mapping[str, float] = field(default_factory=dict)
+    # per camera (dx, dy) px: the image shift fitted to that view (pipeline/tip_views.py);
+    # empty where the views agreed and one pose fitted both
+    view_shift_px: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
@@ -304,6 +308,7 @@ def refine_tip(
     max_disagreement_px: float = 3.0,
     reweight: bool = True,
     triangulate_disagreement: bool = True,
+    fit_view_shifts: bool = True,
     fit_dilation: bool = _FIT_DILATION,
     occluders_world: np.ndarray | None = None,
 ) -> TipRefinement:
@@ -389,25 +394,34 @@ def refine_tip(
             x, u0, e1, e2, r, length, steps, h_world_m, cameras, names, pts, gate_px,
             iterations, min_points, gate_settle_m, reweight, fit_dilation, last, lin, dilation,
         )  # fmt: skip
+    noise, shift_px, shape_rms, tau = _outline_figures(names, last, lin, dilation)
+    # views that disagree beyond what the outline's noise explains (a calibration error): the
+    # one magnet's outline cannot fit both, and the joint fit bends its axis and length to
+    # share the disagreement, which moves the tip by several times what the error does to a
+    # point. Then one consistent magnet is fitted with a shift of each view's image
+    # (pipeline/tip_views.py), its prior the rig's stated calibration covariance
+    significant = [
+        shift_px[n] > _DISAGREE_SIGMAS * noise[n] * np.sqrt(4.0 * tau[n] / max(last[n].size, 1))
+        for n in names
+    ]
+    view_shift: dict[str, np.ndarray] = {}
+    # (or where the joint fit's shape misfits beyond its gate: its compromise shows as outline
+    # noise as much as a shift; not otherwise: on views that agree the shifts' freedom only
+    # costs the tip precision, 9 -> 37 um on an exact render)
+    over_gate = any(shape_rms[n] > max(max_rms_px, _GATE_PER_NOISE * noise[n]) for n in names)
+    if fit_view_shifts and (over_gate or any(significant)) and not fit_dilation:
+        t_joint, _ = _pose(x, u0, e1, e2)
+        prior = {n: shift_prior_px2(cameras[n], t_joint, shift_px[n]) for n in names}
+        x, view_shift, last, lin, it2, converged = refit_with_view_shifts(
+            x, u0, e1, e2, r * _RIM_SCALE, length, steps, h_world_m, cameras, names, pts,
+            gate_px[-1], prior, _COS1, _SIN1, _N_RIM, _point_variance, min_points,
+        )  # fmt: skip
+        it += it2
+        noise, shift_px, shape_rms, tau = _outline_figures(names, last, lin, dilation)
+        # the disagreement is now the fitted shift itself (what is left is the shape's)
+        shift_px = {n: float(np.hypot(*view_shift[n])) for n in names}
     t, u = _pose(x, u0, e1, e2)
     rms = {n: float(np.sqrt(np.mean(last[n] ** 2))) for n in names}
-    # per camera: the outline's noise in this frame (scatter about its running mean along the
-    # outline), the image shift that best explains its residuals (the views' disagreement)
-    # and the misfit left once it is removed (the shape's own)
-    noise, shift_px, shape_rms, tau = {}, {}, {}, {}
-    for n in names:
-        _, nrm, order, _ = lin[n]
-        noise[n] = local_scatter(last[n][order], _NOISE_WINDOW)
-        tau[n] = correlation_time(last[n][order])
-        # the share of the residuals that a small shift and turn of this view's image explain
-        # (what a calibration error does to it; a motion along a direction few normals see
-        # is not resolved and does not count)
-        # (judged with the view's fitted dilation put back: a segmentation's threshold leaves
-        # a tenth or two of a pixel, the body's outline taken for the magnet's more)
-        raw = last[n] + dilation[n]
-        sb = _similarity_part(lin[n][3], nrm, raw)
-        shift_px[n] = float(np.sqrt(np.mean(sb**2)))
-        shape_rms[n] = float(np.sqrt(np.mean((raw - sb) ** 2)))
     # crack points lie within half a pixel of the true edge (scatter ~0.25 px on a fitted
     # outline of a clean mask); a pose stuck on the body's or another part's outline leaves a
     # larger misfit (0.7-1.7 px from starts 2-4 mm off). The gate follows the outline's noise
@@ -422,11 +436,16 @@ def refine_tip(
             f"{shape_rms[worst]:.2f} px RMS (> {gates[worst]:.2f} px at outline noise "
             f"{noise[worst]:.2f} px) after {it} iterations"
         )
-    if max(shift_px.values()) > max_disagreement_px:
-        w = max(shift_px, key=shift_px.get)
+    # a shift beyond what the rig's stated calibration allows (4 sigma of its prior) or, with
+    # no shift fitted, beyond max_disagreement_px: the views do not show one magnet
+    lim = {n: max_disagreement_px for n in names}
+    if view_shift:
+        lim = {n: max(max_disagreement_px, 4.0 * float(np.sqrt(np.trace(prior[n])))) for n in names}
+    w = max(names, key=lambda n: shift_px[n] / lim[n])
+    if shift_px[w] > lim[w]:
         raise ValueError(
             f"refine_tip: camera {w!r}: the magnet's outline is {shift_px[w]:.2f} px off the "
-            f"other views' (> {max_disagreement_px:g} px)"
+            f"other views' (> {lim[w]:.3g} px)"
         )
     counts = {n: int(last[n].size) for n in names}
     wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
@@ -434,18 +453,13 @@ def refine_tip(
     cov5 = _covariance(
         lin, wts, names, cameras, t, length, fit_dilation, residuals=last, parts=parts
     )
-    # views that disagree beyond what the outline's noise explains (a calibration error): the
-    # one magnet's outline cannot fit both, and the joint fit spreads the disagreement over
-    # its axis and length too, which can move the tip by several times what the error does to
-    # a point. Then the tip is each view's own image of it (the fitted tip's projection moved
-    # by that view's similarity), triangulated with equal weights per camera, as the
-    # perfect method of issue 13 (item 6) does with the true images
-    significant = [
-        shift_px[n] > _DISAGREE_SIGMAS * noise[n] * np.sqrt(4.0 * tau[n] / max(last[n].size, 1))
-        for n in names
-    ]
+    # views that disagree and no shifts fitted (``fit_view_shifts`` off): the tip is each
+    # view's own image of it (the fitted tip's projection moved by that view's similarity),
+    # triangulated with equal weights per camera, as the perfect method of issue 13 (item 6)
+    # does with the true images. With the shifts fitted the pose is that already.
     tip_world = t.copy()
-    if triangulate_disagreement and any(significant):
+    triangulated = bool(triangulate_disagreement and any(significant) and not view_shift)
+    if triangulated:
         tip_world = _triangulated_tip(lin, last, names, cameras, t)
     return TipRefinement(
         tip_world=tip_world,
@@ -462,8 +476,9 @@ def refine_tip(
         noise_px=noise,
         disagreement_px=shift_px,
         misfit_px=shape_rms,
-        triangulated=bool(triangulate_disagreement and any(significant)),
+        triangulated=triangulated,
         dilation_px=dict(dilation),
+        view_shift_px={n: (float(v[0]), float(v[1])) for n, v in view_shift.items()},
     )
 
 
@@ -646,6 +661,27 @@ _GATE_PER_NOISE = 1.5
 # outline points over which the noise is told from the misfit: ~12 px of outline, longer than
 # a noisy edge's wobble (a few px) and shorter than the magnet's sides and cap (~80-130 px)
 _NOISE_WINDOW = 25
+
+
+def _outline_figures(names, last, lin, dilation):
+    """Per camera: the outline's noise in this frame (scatter about its running mean along
+    the outline), the residuals' correlation time, the RMS of the part of the residuals a
+    small shift and turn of the view's image explains (the views' disagreement) and the
+    misfit left once it is removed (the shape's own): (noise, shift, shape, tau) by camera."""
+    noise, shift_px, shape_rms, tau = {}, {}, {}, {}
+    for n in names:
+        _, nrm, order, _ = lin[n]
+        noise[n] = local_scatter(last[n][order], _NOISE_WINDOW)
+        tau[n] = correlation_time(last[n][order])
+        # (what a calibration error does to the view; a motion along a direction few normals
+        # see is not resolved and does not count), judged with the view's fitted dilation put
+        # back: a segmentation's threshold leaves a tenth or two of a pixel, the body's
+        # outline taken for the magnet's more
+        raw = last[n] + dilation[n]
+        sb = _similarity_part(lin[n][3], nrm, raw)
+        shift_px[n] = float(np.sqrt(np.mean(sb**2)))
+        shape_rms[n] = float(np.sqrt(np.mean((raw - sb) ** 2)))
+    return noise, shift_px, shape_rms, tau
 
 
 def _similarity_part(pts: np.ndarray, nrm: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ from pipeline.segmentation import BackgroundModel, segment, segment_one, tube_pr
 from pipeline.segmentation.core import SIGMA_FLOOR_DN
 from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
+from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
 from pipeline.uncertainty import length_covariance
 
@@ -238,6 +239,8 @@ class VisionChain:
                     tip = refine_tip(fit, masks, cameras, cat)
             except ValueError as e:
                 tip_error = f"tip not refined: {e}"
+            if tip is None and not (fc.refine_centerline and fit.centerline_world is not None):
+                tip, tip_error = _tip_from_images(masks, cameras, cat, fit, tip_error)
         refined = fit
         if fc.refine_centerline and fit.centerline_world is not None:
             try:
@@ -247,11 +250,17 @@ class VisionChain:
                         # axis is the body's end tangent, which the phantom bends), and another
                         # part of the body may cross the magnet's outline: refine the body
                         # first, restart the magnet from its end, off the body's image
-                        cl = refine_centerline(fit.centerline_world, masks, cameras, cat)
+                        body_error = None
                         try:
+                            cl = refine_centerline(fit.centerline_world, masks, cameras, cat)
                             tip, tip_error = _tip_off_the_body(masks, cameras, cat, cl), None
                         except ValueError as e:
+                            body_error = e
                             tip_error += f"; nor off the body: {e}"
+                        if tip is None:
+                            tip, tip_error = _tip_from_images(masks, cameras, cat, fit, tip_error)
+                        if tip is None and body_error is not None:
+                            raise body_error
                     start = fit.centerline_world if cl is None else cl.centerline_world
                     magnet = None if tip is None else (tip.tip_world, tip.direction_world)
                     cl = refine_centerline(start, masks, cameras, cat, magnet=magnet)
@@ -687,6 +696,20 @@ def _tip_cov(
     return cov + length_covariance(
         residual_m, tip.direction_world, cov, isotropic=residual_m < -tol_m
     )
+
+
+def _tip_from_images(masks, cameras, cat, fit, tip_error: str):
+    """(tip, None) from a start found in the images alone (pipeline/tip_views.py: the
+    magnet's image cores triangulated, its axis from where the body leaves them), for a link
+    fit whose track left the body (the two views' ghost volume where the body runs along the
+    epipolar planes); else (None, ``tip_error`` with why not)."""
+    try:
+        tip = tip_from_images(
+            masks, cameras, cat, fit, lambda start: refine_tip(start, masks, cameras, cat)
+        )
+    except ValueError as e:
+        return None, f"{tip_error}; nor from the images: {e}"
+    return tip, None
 
 
 def _tip_off_the_body(masks, cameras, cat, cl: CenterlineRefinement) -> TipRefinement:
