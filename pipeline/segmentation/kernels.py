@@ -11,6 +11,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from pipeline.segmentation.kernels_edge import half_max_cut_rows
+
 
 def _words_ok(a: np.ndarray) -> bool:
     """A uint8 image whose rows can be read as 64-bit words (little-endian byte order)."""
@@ -571,32 +573,12 @@ def half_max_cut(raw, ds, peak, floor, zone, pc, ymap, xmap, shadow, y0, x0):
     and the floor (2 ds < peak + floor, floor counted only where 2 floor <= peak). core.py's
     OpenCV chain, one pass. ``peak`` and ``floor`` cover raw[y0:, x0:] (their shape); ``raw``,
     ``ds``, ``ymap`` and ``xmap`` are the whole work box's. (A branch-free select per pixel
-    was 6x slower here than skipping the unset pixels.)"""
-    h, w = peak.shape
-    zero = np.float32(0.0)
-    for i in range(h):
-        y = y0 + i
-        by = ymap[y]
-        for j in range(w):
-            x = x0 + j
-            if raw[y, x] == 0:
-                continue
-            v2 = ds[y, x] + ds[y, x]
-            pk = peak[i, j]
-            if not (v2 >= pk):
-                raw[y, x] = 0
-                continue
-            if shadow:
-                bx = xmap[x]
-                if zone[by, bx]:
-                    if v2 < pc[by, bx]:
-                        raw[y, x] = 0
-                        continue
-                    fl = floor[i, j]
-                    if not (fl + fl <= pk):
-                        fl = zero
-                    if v2 < pk + fl:
-                        raw[y, x] = 0
+    was 6x slower here than skipping the unset pixels.) The loop is kernels_edge's, over whole
+    rows (the chain runs it over each row's span of set pixels)."""
+    n = raw.shape[0]
+    lo = np.full(n, x0, np.int32)
+    hi = np.full(n, x0 + peak.shape[1], np.int32)
+    half_max_cut_rows(raw, ds, peak, floor, zone, pc, ymap, xmap, shadow, y0, x0, lo, hi)
 
 
 @njit(cache=True, nogil=True)

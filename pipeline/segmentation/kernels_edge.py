@@ -1,8 +1,9 @@
-"""kernels.half_max_cut over each row's extent of set pixels only (the extents that
-kernels._threshold_runs records as it writes the threshold): the same pixels cleared, bit for
-bit (tests/segmentation/test_kernels_bits_coarse_edge.py holds half_max_cut as the reference). Why: the
-cut visited every pixel of the foreground's box (grown by the half-maximum window) to skip
-the unset ones; a catheter crossing that box diagonally sets ~30 % of the box's row spans
+"""The half-maximum cut (kernels.half_max_cut) over each row's extent of set pixels only (the
+extents that kernels._threshold_runs records as it writes the threshold): the same pixels
+cleared, bit for bit (tests/segmentation/test_kernels_bits_coarse_edge.py checks it against
+half_max_cut over whole rows, and tests/segmentation/test_fast_paths.py that against OpenCV).
+Why: the cut visited every pixel of the foreground's box (grown by the half-maximum window) to
+skip the unset ones; a catheter crossing that box diagonally sets ~30 % of the box's row spans
 (~0.1 ms an image on a tracked box)."""
 
 from __future__ import annotations
