@@ -405,6 +405,7 @@ def refine_tip(
         for n in names
     ]
     view_shift: dict[str, np.ndarray] = {}
+    shift_joint = shift_px
     # (or where the joint fit's shape misfits beyond its gate: its compromise shows as outline
     # noise as much as a shift; not otherwise: on views that agree the shifts' freedom only
     # costs the tip precision, 9 -> 37 um on an exact render)
@@ -417,7 +418,12 @@ def refine_tip(
             gate_px[-1], prior, _COS1, _SIN1, _N_RIM, _point_variance, min_points,
         )  # fmt: skip
         it += it2
+        noise_joint, shift_joint = noise, shift_px
         noise, shift_px, shape_rms, tau = _outline_figures(names, last, lin, dilation)
+        # the outline's noise is at most what either fit leaves (the refit takes its points
+        # afresh at the last gate: an occluder's edge there would raise it, and the gate
+        # with it)
+        noise = {n: min(noise[n], noise_joint[n]) for n in names}
         # the disagreement is now the fitted shift itself (what is left is the shape's)
         shift_px = {n: float(np.hypot(*view_shift[n])) for n in names}
     t, u = _pose(x, u0, e1, e2)
@@ -436,17 +442,25 @@ def refine_tip(
             f"{shape_rms[worst]:.2f} px RMS (> {gates[worst]:.2f} px at outline noise "
             f"{noise[worst]:.2f} px) after {it} iterations"
         )
-    # a shift beyond what the rig's stated calibration allows (4 sigma of its prior) or, with
-    # no shift fitted, beyond max_disagreement_px: the views do not show one magnet
-    lim = {n: max_disagreement_px for n in names}
-    if view_shift:
-        lim = {n: max(max_disagreement_px, 4.0 * float(np.sqrt(np.trace(prior[n])))) for n in names}
-    w = max(names, key=lambda n: shift_px[n] / lim[n])
-    if shift_px[w] > lim[w]:
-        raise ValueError(
-            f"refine_tip: camera {w!r}: the magnet's outline is {shift_px[w]:.2f} px off the "
-            f"other views' (> {lim[w]:.3g} px)"
-        )
+    # a fitted shift beyond what the rig's stated calibration allows (its prior's 99.9 %
+    # ellipse: a wrong outline, e.g. an occluder's edge, taken for a calibration error) or,
+    # with no shift fitted or no calibration stated, a joint fit's disagreement beyond
+    # max_disagreement_px: the views do not show one magnet
+    for n in names:
+        if view_shift and cameras[n].has_calibration_sigma:
+            m2 = float(view_shift[n] @ np.linalg.solve(prior[n], view_shift[n]))
+            if m2 > _SHIFT_CHI2:
+                raise ValueError(
+                    f"refine_tip: camera {n!r}: the magnet's outline is {shift_px[n]:.2f} px "
+                    f"off the other views' ({np.sqrt(m2):.1f} sigma of the rig's stated "
+                    f"calibration, > {np.sqrt(_SHIFT_CHI2):.1f})"
+                )
+        elif shift_joint[n] > max_disagreement_px:
+            # (judged on the joint fit's similarity, as max_disagreement_px was set for)
+            raise ValueError(
+                f"refine_tip: camera {n!r}: the magnet's outline is {shift_joint[n]:.2f} px "
+                f"off the other views' (> {max_disagreement_px:g} px)"
+            )
     counts = {n: int(last[n].size) for n in names}
     wts = {n: 1.0 / (max(float(np.mean(last[n] ** 2)), 1e-4) * tau[n]) for n in names}
     parts: dict[str, np.ndarray] = {}
@@ -618,6 +632,8 @@ def _compiled_loop(
     return x, int(it), bool(converged)
 
 
+# chi-square of 2 degrees of freedom at 99.9 %: a view's fitted shift against its prior
+_SHIFT_CHI2 = 13.8
 # a view's disagreement (the RMS its similarity explains) is significant beyond this many
 # times what the outline's noise alone gives it (noise x sqrt(4 parameters x tau / points))
 _DISAGREE_SIGMAS = 3.0

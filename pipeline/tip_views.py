@@ -126,7 +126,7 @@ def refit_with_view_shifts(
             b[n] = b[n] + delta[5 + 2 * c : 7 + 2 * c]
         step_m = max(np.linalg.norm(delta[:3]), np.linalg.norm(delta[3:5]) * length)
         step_px = float(np.max(np.abs(delta[5:]))) if k else 0.0
-        if it > 2 and step_m < 2e-6 and step_px < 0.03:
+        if it >= 2 and step_m < 2e-6 and step_px < 0.03:
             converged = True
             break
     return x, b, last, lin, it, converged
@@ -191,27 +191,42 @@ def magnet_centre_from_images(
     for n in names:
         cam = cameras[n]
         m = np.asarray(masks[n])
-        ys, xs = np.nonzero(m)
-        if xs.size == 0:
+        # the mask's bounding box (OpenCV's: ~0.6 ms, np.nonzero ~19 ms on a full frame)
+        u8 = (
+            m.view(np.uint8)
+            if m.dtype == np.bool_ and m.flags.c_contiguous
+            else (m != 0).astype(np.uint8)
+        )
+        bx, by, bw, bh = cv2.boundingRect(u8)
+        if bw == 0 or bh == 0:
             raise ValueError(f"the magnet from the images: camera {n!r}'s mask is empty")
         z = float(cam.to_camera(np.asarray(near_world, np.float64)[None])[0, 2])
         if not z > 0:
             raise ValueError(f"the magnet from the images: camera {n!r} is behind the tip")
         f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
         r_body, r_mag = f * catheter.body_radius_m / z, f * catheter.magnet_radius_m / z
-        # the mask's box (1 px margin: the distance transform measures to the box's edge too)
-        x0, y0 = max(int(xs.min()) - 1, 0), max(int(ys.min()) - 1, 0)
-        x1, y1 = min(int(xs.max()) + 2, m.shape[1]), min(int(ys.max()) + 2, m.shape[0])
-        box = np.ascontiguousarray(m[y0:y1, x0:x1], dtype=np.uint8)
+        # the mask's box (a margin: the distance transform measures to the box's edge too),
+        # in blocks of q x q pixels (a quarter of the body's image radius: the start needs
+        # a fraction of a millimetre, and the full-resolution transform of a bent catheter's
+        # box cost ~25 ms)
+        q = max(1, int(r_body // 4))
+        x0, y0 = max(bx - q, 0), max(by - q, 0)
+        x1, y1 = min(bx + bw + 2 * q, m.shape[1]), min(by + bh + 2 * q, m.shape[0])
+        x1, y1 = x0 + (x1 - x0) // q * q, y0 + (y1 - y0) // q * q
+        box = np.ascontiguousarray(u8[y0:y1, x0:x1]) * np.uint8(255)
+        if q > 1:  # a block is in the mask when most of it is (INTER_AREA: the block mean)
+            box = cv2.resize(box, ((x1 - x0) // q, (y1 - y0) // q), interpolation=cv2.INTER_AREA)
+        box = (box > 127).astype(np.uint8)
         dt = cv2.distanceTransform(box, cv2.DIST_L2, 5)
-        core = (dt > 0.5 * (r_body + r_mag)).astype(np.uint8)
+        core = (dt > 0.5 * (r_body + r_mag) / q).astype(np.uint8)
         k, _, stats, centroids = cv2.connectedComponentsWithStats(core)
         if k < 2:
             raise ValueError(
                 f"the magnet from the images: camera {n!r} shows nothing as wide as the magnet"
             )
         j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        uv[n] = centroids[j] + np.array([x0, y0], np.float64)
+        # a block's centre is at q (i + 1/2) - 1/2 in pixels
+        uv[n] = q * (centroids[j] + 0.5) - 0.5 + np.array([x0, y0], np.float64)
     return triangulate_px(cameras, uv)
 
 
@@ -296,9 +311,8 @@ def tip_from_images(masks, cameras, catheter, fit, refine) -> object:
     """The magnet's pose fitted from a start found in the images alone (module docstring):
     its centre triangulated from the cores of its images, its axis each candidate of
     :func:`magnet_axis_candidates` (and the link fit's last link), each refined by
-    ``refine(start_fit)`` (pipeline/tip.py ``refine_tip``); the refinement that passes its
-    gates with the least misfit. Raises ValueError (the last refinement's reason) if none
-    does."""
+    ``refine(start_fit)`` (pipeline/tip.py ``refine_tip``) in that order; the first that
+    passes its gates. Raises ValueError (the last refinement's reason) if none does."""
     from pipeline.fitting import linkfit_from_joints
 
     c = magnet_centre_from_images(masks, cameras, catheter, np.asarray(fit.tip_world))
@@ -306,20 +320,15 @@ def tip_from_images(masks, cameras, catheter, fit, refine) -> object:
     u_fit = np.asarray(fit.directions_world[-1], np.float64)
     axes.append(u_fit / np.linalg.norm(u_fit))
     half = 0.5 * float(catheter.magnet_length_m)
-    best, best_misfit, why = None, np.inf, "no axis to start from"
+    why = "no axis to start from"
     for u in axes:
         start = linkfit_from_joints(np.stack([c - half * u, c + half * u]))
         try:
-            tip = refine(start)
+            # the first that passes the gates: each refinement costs ~6 ms
+            return refine(start)
         except ValueError as e:
             why = str(e)
-            continue
-        misfit = max(tip.misfit_px.values())
-        if misfit < best_misfit:
-            best, best_misfit = tip, misfit
-    if best is None:
-        raise ValueError(why)
-    return best
+    raise ValueError(why)
 
 
 __all__ = [

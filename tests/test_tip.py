@@ -302,9 +302,11 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
     (pipeline/simulate/imaging.py CalibrationError): never refused, the disagreement of the
     views reported, and the tip where the perfect method would put it (the true tip's images
     triangulated with the nominal rig, pipeline/validate/imaging.py): RMS over eight draws
-    within 1.5x of the bound's error. Measured: 1.14x (0.238 against 0.209 mm; without the
-    triangulation of the 6 draws whose views disagree 1.24x; the reweighting moves the tip by
-    ~3 % of the bound's error, either way).
+    within 1.5x of the bound's error, with the rig's sigmas stated or not. Measured: 1.23x
+    (0.258 against 0.209 mm; 1.20x with the sigmas stated, the shifts' prior; the joint fit
+    with the triangulation of the views that disagree gave 1.14x on these eight draws, which
+    fit a shift per view now: on the 40 per-frame draws of ``validate imaging`` the shifts
+    give 0.91x over the frames reported ok against 1.10x, tests/test_tip_views.py).
 
     With the calibration sigmas in the rig file the covariance covers the error: a
     calibration's 1-sigma error is ~0.1-0.2 mm here; without them the covariance holds only
@@ -316,7 +318,7 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
 
     cat, pts, masks, fit = arc_frame
     ce = CalibrationError()
-    ours, bound, to_bound, nees_values, triangulated = [], [], [], [], 0
+    ours, ours_sig, bound, to_bound, nees_values, shifted = [], [], [], [], [], 0
     for seed in range(8):
         bad = ce.perturb(rig, np.random.default_rng(seed))  # it carries the calibration's sigmas
         b = perfect_method_tips(rig, bad, pts[-1][None])[0]
@@ -324,7 +326,7 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
         bare = {n: dataclasses.replace(c, **nosig) for n, c in bad.cameras.items()}
         res = refine_tip(fit, masks, bare, cat)
         assert set(res.disagreement_px) == {"top", "side"}
-        triangulated += res.triangulated
+        shifted += bool(res.view_shift_px)
         ours.append(np.linalg.norm(res.tip_world - pts[-1]))
         bound.append(np.linalg.norm(b - pts[-1]))
         to_bound.append(np.linalg.norm(res.tip_world - b))
@@ -334,20 +336,23 @@ def test_calibration_error_follows_the_perfect_method_bound(rig, arc_frame):
             assert c.sigma_rot_rad == pytest.approx(np.radians(ce.sigma_rot_deg))
             assert c.sigma_f_px == pytest.approx(ce.sigma_focal_rel * c.K[0, 0], rel=0.01)
         with_sigma = refine_tip(fit, masks, cams, cat)
-        np.testing.assert_allclose(with_sigma.tip_world, res.tip_world, atol=1e-12)
+        ours_sig.append(np.linalg.norm(with_sigma.tip_world - pts[-1]))
         # without the sigmas only the misfit the error leaves in the outlines counts
         assert np.trace(with_sigma.cov_world_m2) > 3 * np.trace(res.cov_world_m2)
-        d = res.tip_world - pts[-1]
+        d = with_sigma.tip_world - pts[-1]
         nees_values.append(float(d @ np.linalg.solve(with_sigma.cov_world_m2, d)))
 
     def rms(v):
         return float(np.sqrt(np.mean(np.square(v))))
 
-    print(f"ours {rms(ours) * 1e3:.3f} mm, bound {rms(bound) * 1e3:.3f} mm, NEES {nees_values}")
+    print(
+        f"ours {rms(ours) * 1e3:.3f} (stated sigmas {rms(ours_sig) * 1e3:.3f}) mm, bound {rms(bound) * 1e3:.3f} mm, NEES {nees_values}"
+    )
     assert rms(ours) <= 1.5 * rms(bound)
+    assert rms(ours_sig) <= 1.5 * rms(bound)
     assert rms(to_bound) < 0.75 * rms(bound)
-    # the views disagree significantly in most draws, and those tips are triangulated
-    assert triangulated >= 4
+    # the views disagree significantly in most draws, and those fit a shift per view
+    assert shifted >= 4
     assert np.mean(nees_values) < 12.0  # 3 for the draws' distribution; 8 draws scatter
 
 
