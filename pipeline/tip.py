@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -321,17 +321,70 @@ def refine_tip(
     when the magnet leaves a camera's image, a camera's silhouette has too few outline points
     near the magnet, fewer than two cameras support the fit, or the fitted outline misfits a
     silhouette by more than ``max_rms_px`` RMS or 1.5 times its outline noise, whichever is
-    larger, or one view's outline is shifted against the others' by more
-    than ``max_disagreement_px`` RMS. ``reweight``: weigh each camera by its own residuals at
-    the last gate (module docstring); ``fit_dilation``: fit each view's dilation (off);
-    ``triangulate_disagreement``: triangulate the tip when the views disagree. ``gate_settle_m``: a gate is narrowed once
-    the Gauss-Newton step falls below it (or after 4 iterations at it).
+    larger, or one view's outline is shifted against the others' beyond what the rig's stated
+    calibration allows (or, where it states none, by more than ``max_disagreement_px`` RMS).
+    ``reweight``: weigh each camera by its own residuals at the last gate (module docstring);
+    ``fit_view_shifts``: where the views disagree, fit one magnet and a shift of each view's
+    image (pipeline/tip_views.py); ``fit_dilation``: fit each view's dilation (off);
+    ``triangulate_disagreement``: without the shifts, triangulate the tip when the views
+    disagree. ``gate_settle_m``: a gate is narrowed once the Gauss-Newton step falls below it
+    (or after 4 iterations at it). A pose that moved further than ``roi_margin_m`` from the
+    start saw its outline through an ROI placed about the start, which may have cut it: it
+    is refined once more from where it ended (the first result kept if that one is refused).
     ``occluders_world``: centerline points (K, 3) m of body parts that may cross the magnet's
     image (e.g. the refined body of :mod:`pipeline.centerline`, up to ~a magnet radius before
     the magnet); outline points within the body's image half-width + 2 px of their image are
     the body's, not the magnet's, and are not used.
     Example: ``refine_tip(fit, silhouettes.masks, rig.cameras, recording.catheter).tip_world``.
     """
+    kw = dict(
+        iterations=iterations, gate_px=gate_px, roi_margin_m=roi_margin_m,
+        min_points=min_points, gate_settle_m=gate_settle_m, max_rms_px=max_rms_px,
+        max_disagreement_px=max_disagreement_px, reweight=reweight,
+        triangulate_disagreement=triangulate_disagreement, fit_view_shifts=fit_view_shifts,
+        fit_dilation=fit_dilation, occluders_world=occluders_world,
+    )  # fmt: skip
+    first = _refine_tip_once(fit, masks, cameras, catheter, **kw)
+    if not first.shift_m > roi_margin_m:
+        return first
+    from pipeline.fitting import linkfit_from_joints
+
+    L = float(catheter.magnet_length_m)
+    t, u = first.tip_world, first.direction_world
+    try:
+        again = _refine_tip_once(
+            linkfit_from_joints(np.stack([t - L * u, t])), masks, cameras, catheter, **kw
+        )
+    except ValueError:
+        return first
+    tip0 = np.asarray(fit.tip_world, dtype=np.float64)
+    return replace(
+        again,
+        shift_m=float(np.linalg.norm(again.tip_world - tip0)),
+        iterations=first.iterations + again.iterations,
+    )
+
+
+def _refine_tip_once(
+    fit: LinkFit,
+    masks: Mapping[str, np.ndarray],
+    cameras: Mapping[str, Camera],
+    catheter: Catheter,
+    *,
+    iterations: int = 20,
+    gate_px: tuple[float, ...] = (40.0, 15.0, 5.0, 3.0),
+    roi_margin_m: float = 1.5e-3,
+    min_points: int = 30,
+    gate_settle_m: float = 50e-6,
+    max_rms_px: float = 0.6,
+    max_disagreement_px: float = 3.0,
+    reweight: bool = True,
+    triangulate_disagreement: bool = True,
+    fit_view_shifts: bool = True,
+    fit_dilation: bool = _FIT_DILATION,
+    occluders_world: np.ndarray | None = None,
+) -> TipRefinement:
+    """One refinement from ``fit`` (:func:`refine_tip`)."""
     r = float(catheter.magnet_radius_m)
     length = float(catheter.magnet_length_m)
     if not (r > 0 and length > 0):
