@@ -344,7 +344,7 @@ def refine_tip(
         triangulate_disagreement=triangulate_disagreement, fit_view_shifts=fit_view_shifts,
         fit_dilation=fit_dilation, occluders_world=occluders_world,
     )  # fmt: skip
-    first = _refine_tip_once(fit, masks, cameras, catheter, **kw)
+    first = _refine_tip_once(fit, masks, cameras, catheter, kw)
     if not first.shift_m > roi_margin_m:
         return first
     from pipeline.fitting import linkfit_from_joints
@@ -353,7 +353,7 @@ def refine_tip(
     t, u = first.tip_world, first.direction_world
     try:
         again = _refine_tip_once(
-            linkfit_from_joints(np.stack([t - L * u, t])), masks, cameras, catheter, **kw
+            linkfit_from_joints(np.stack([t - L * u, t])), masks, cameras, catheter, kw
         )
     except ValueError:
         return first
@@ -370,21 +370,17 @@ def _refine_tip_once(
     masks: Mapping[str, np.ndarray],
     cameras: Mapping[str, Camera],
     catheter: Catheter,
-    *,
-    iterations: int = 20,
-    gate_px: tuple[float, ...] = (40.0, 15.0, 5.0, 3.0),
-    roi_margin_m: float = 1.5e-3,
-    min_points: int = 30,
-    gate_settle_m: float = 50e-6,
-    max_rms_px: float = 0.6,
-    max_disagreement_px: float = 3.0,
-    reweight: bool = True,
-    triangulate_disagreement: bool = True,
-    fit_view_shifts: bool = True,
-    fit_dilation: bool = _FIT_DILATION,
-    occluders_world: np.ndarray | None = None,
+    kw: Mapping,
 ) -> TipRefinement:
-    """One refinement from ``fit`` (:func:`refine_tip`)."""
+    """One refinement from ``fit`` with :func:`refine_tip`'s keywords ``kw`` (all of them)."""
+    iterations, gate_px, roi_margin_m = kw["iterations"], kw["gate_px"], kw["roi_margin_m"]
+    min_points, gate_settle_m, max_rms_px = kw["min_points"], kw["gate_settle_m"], kw["max_rms_px"]
+    max_disagreement_px, reweight = kw["max_disagreement_px"], kw["reweight"]
+    triangulate_disagreement, fit_view_shifts = (
+        kw["triangulate_disagreement"],
+        kw["fit_view_shifts"],
+    )
+    fit_dilation, occluders_world = kw["fit_dilation"], kw["occluders_world"]
     r = float(catheter.magnet_radius_m)
     length = float(catheter.magnet_length_m)
     if not (r > 0 and length > 0):
