@@ -421,7 +421,7 @@ def _grow_seeds(d, strong, weak, out, seeds, stack):
     a megabyte here (NumPy's allocator reuses its memory)."""
     H, W = d.shape
     s32, w32 = np.float32(strong), np.float32(weak)
-    top, k = 0, 0
+    k = 0
     for y in range(H):
         for x in range(W):
             v = d[y, x]
@@ -429,21 +429,34 @@ def _grow_seeds(d, strong, weak, out, seeds, stack):
                 continue
             seeds[k] = v
             k += 1
-            if out[y, x]:
-                continue
-            out[y, x] = True
-            stack[top] = y * W + x
-            top += 1
-            while top:
-                top -= 1
-                p = stack[top]
-                py, px = p // W, p % W
-                for yy in range(max(py - 1, 0), min(py + 2, H)):
-                    for xx in range(max(px - 1, 0), min(px + 2, W)):
-                        if not out[yy, xx] and d[yy, xx] > w32:
-                            out[yy, xx] = True
-                            stack[top] = yy * W + xx
-                            top += 1
+            if not out[y, x]:
+                flood_from(d, w32, out, stack, y * W + x)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def flood_from(d, w32, out, stack, p0):
+    """The 8-connected flood fill of ``out`` from flat index ``p0`` (set here) over pixels
+    with d > w32, depth-first on ``stack``: (count, x0, y0, x1, y1) of what it set (the box
+    inclusive)."""
+    H, W = d.shape
+    out[p0 // W, p0 % W] = True
+    stack[0] = p0
+    top, n = 1, 0
+    x0, y0, x1, y1 = W, H, -1, -1
+    while top:
+        top -= 1
+        p = stack[top]
+        py, px = p // W, p % W
+        n += 1
+        x0, x1 = min(x0, px), max(x1, px)
+        y0, y1 = min(y0, py), max(y1, py)
+        for yy in range(max(py - 1, 0), min(py + 2, H)):
+            for xx in range(max(px - 1, 0), min(px + 2, W)):
+                if not out[yy, xx] and d[yy, xx] > w32:
+                    out[yy, xx] = True
+                    stack[top] = yy * W + xx
+                    top += 1
+    return n, x0, y0, x1, y1
 
 
 # ---------------------------------------------------------------------------------------------

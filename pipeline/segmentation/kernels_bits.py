@@ -185,23 +185,25 @@ def _close_gap(bits, w, hw, gap):
     return count
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _morph_twice(a, hw, inside, first):
+    """``_morph`` with ``first``, then with ``not first`` (an opening or a closing by ``hw``)."""
+    t = np.empty(a.shape, np.uint64)
+    _morph(a, t, hw, inside, first)
+    a2 = np.empty(a.shape, np.uint64)
+    _morph(t, a2, hw, inside, not first)
+    return a2
+
+
 @njit(cache=True, nogil=True)
 def _open_close(bits, w, hw_open, hw_close, out):
     H, nw = bits.shape
     inside = _inside(nw, w)
     a = bits
     if hw_open.shape[0]:
-        t = np.empty((H, nw), np.uint64)
-        _morph(a, t, hw_open, inside, True)
-        a2 = np.empty((H, nw), np.uint64)
-        _morph(t, a2, hw_open, inside, False)
-        a = a2
+        a = _morph_twice(a, hw_open, inside, True)
     if hw_close.shape[0]:
-        t = np.empty((H, nw), np.uint64)
-        _morph(a, t, hw_close, inside, False)
-        a2 = np.empty((H, nw), np.uint64)
-        _morph(t, a2, hw_close, inside, True)
-        a = a2
+        a = _morph_twice(a, hw_close, inside, False)
     for y in range(H):
         for q in range(nw):
             out[y, q] = a[y, q] & inside[q]

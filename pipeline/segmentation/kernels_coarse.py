@@ -14,7 +14,7 @@ import sys
 import numpy as np
 from numba import njit
 
-from pipeline.segmentation.kernels import _lane_sums4
+from pipeline.segmentation.kernels import _lane_sums4, flood_from
 
 
 def coarse_fast_ok(region: np.ndarray, f: int) -> bool:
@@ -84,30 +84,17 @@ def _coarse_diff4(words, bc, gain, offset, strong, weak, dc, idx, acc):
 def _grow_from(d, weak, idx, n_seed, out, stack):
     """kernels._grow_seeds' flood fill from the listed seeds (flat indices): the count and the
     box of what it reaches as well."""
-    H, W = d.shape
+    W = d.shape[1]
     w32 = np.float32(weak)
-    top, n = 0, 0
-    x0, y0, x1, y1 = W, H, -1, -1
+    n = 0
+    x0, y0, x1, y1 = W, d.shape[0], -1, -1
     for s in range(n_seed):
         p0 = idx[s]
         if out[p0 // W, p0 % W]:
             continue
-        out[p0 // W, p0 % W] = True
-        stack[top] = p0
-        top += 1
-        while top:
-            top -= 1
-            p = stack[top]
-            py, px = p // W, p % W
-            n += 1
-            x0, x1 = min(x0, px), max(x1, px)
-            y0, y1 = min(y0, py), max(y1, py)
-            for yy in range(max(py - 1, 0), min(py + 2, H)):
-                for xx in range(max(px - 1, 0), min(px + 2, W)):
-                    if not out[yy, xx] and d[yy, xx] > w32:
-                        out[yy, xx] = True
-                        stack[top] = yy * W + xx
-                        top += 1
+        m, a0, b0, a1, b1 = flood_from(d, w32, out, stack, p0)
+        n += m
+        x0, y0, x1, y1 = min(x0, a0), min(y0, b0), max(x1, a1), max(y1, b1)
     return n, x0, y0, x1, y1
 
 
