@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline.carving import Grid, carve
 from pipeline.centerline import CenterlineRefinement, refine_centerline
-from pipeline.config import Config, FittingConfig
+from pipeline.config import Config, FittingConfig, QualityConfig
 from pipeline.filtering import filter_cloud
 from pipeline.fitting import fit_links, linkfit_from_centerline, linkfit_from_joints, with_tip
 from pipeline.logger import Logger, NullLogger
@@ -318,7 +318,18 @@ class VisionChain:
         final = fit if ref is None else ref.fit
         with timer("quality"):
             judged = self.assess(final, sil, () if ref is None else ref.reasons)
-        out = self._output(frame, sil, carved, filtered, final, ref, timer, judged)
+        out = _output(
+            frame,
+            sil,
+            carved,
+            filtered,
+            final,
+            ref,
+            timer,
+            judged,
+            self._length_ref(),
+            self.config.quality,
+        )
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
@@ -369,7 +380,18 @@ class VisionChain:
         if judged.quality != "ok":
             return None  # the full chain judges this frame
         self.log_images(frame, sil, log)
-        out = self._output(frame, sil, None, None, ref.fit, ref, timer, judged)
+        out = _output(
+            frame,
+            sil,
+            None,
+            None,
+            ref.fit,
+            ref,
+            timer,
+            judged,
+            self._length_ref(),
+            self.config.quality,
+        )
         out = replace(out, metrics={**out.metrics, "warm_start": 1.0})
         if keep_images:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
@@ -480,21 +502,6 @@ class VisionChain:
             return 0.95 * seg.min_strong_dn
         sigma = min(max(sigma, SIGMA_FLOOR_DN), seg.max_noise_dn)
         return 0.95 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
-
-    def _output(self, frame, sil, carved, filtered, fit, ref, timer, judged) -> VisionOutput:
-        """The frame's output, its quality checked against its tip's uncertainty as well."""
-        out = _output(frame, sil, carved, filtered, fit, ref, timer, judged, self._length_ref())
-        cov = out.tip_cov_world_m2
-        if cov is None:
-            return out
-        # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
-        # same in every frame (a bias of the whole run, reported beside it), not this frame's
-        cal = None if ref is None or ref.tip is None else ref.tip.cov_calibration_world_m2
-        final = with_uncertainty(judged, cov if cal is None else cov - cal, self.config.quality)
-        metrics = {**out.metrics, "check_tip_reach_mm": final.metrics["tip_reach_mm"]}
-        if cal is not None:
-            metrics["check_tip_reach_rig_mm"] = 1e3 * tip_reach_m(cal)
-        return replace(out, quality=final.quality, quality_reason=final.reason, metrics=metrics)
 
     def _remember(self, out: VisionOutput, sil, ref, judged: Assessment, *, full: bool) -> None:
         """Keep a good frame's shape and boxes for the next frame's warm start. Good: the
@@ -622,15 +629,26 @@ def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> 
 
 
 def _output(
-    frame, sil, carved, filtered, fit, ref, timer, judged: Assessment, length_ref=None
-) -> VisionOutput:
+    frame, sil, carved, filtered, fit, ref, timer, judged: Assessment, length_ref=None,
+    quality_cfg: QualityConfig | None = None,
+) -> VisionOutput:  # fmt: skip
+    """The frame's output; with ``quality_cfg``, its quality checked against the tip's own
+    uncertainty as well (pipeline/quality.py ``with_uncertainty``)."""
+    tip = None if ref is None else ref.tip
+    cov = _tip_cov(tip, fit, judged, length_ref)
+    cal = None if tip is None else tip.cov_calibration_world_m2
+    if cov is not None and quality_cfg is not None:
+        # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
+        # same in every frame (a bias of the whole run, reported beside it), not this frame's
+        judged = with_uncertainty(judged, cov if cal is None else cov - cal, quality_cfg)
     metrics = {"fit_residual_rms_m": fit.residual_rms_m}
     if carved is not None:  # a warm-started frame has no cloud
         metrics |= {"n_carved": float(len(carved)), "n_filtered": float(len(filtered))}
     metrics.update({f"check_{k}": float(v) for k, v in judged.metrics.items()})
+    if cov is not None and cal is not None and quality_cfg is not None:
+        metrics["check_tip_reach_rig_mm"] = 1e3 * tip_reach_m(cal)
     if sil is not None:
         metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
-    tip = None if ref is None else ref.tip
     cl = None if ref is None else ref.centerline
     if tip is not None:
         metrics["tip_refine_rms_px"] = float(max(tip.rms_px.values()))
@@ -656,7 +674,7 @@ def _output(
         metrics=metrics,
         quality=judged.quality,
         quality_reason=judged.reason,
-        tip_cov_world_m2=_tip_cov(tip, fit, judged, length_ref),
+        tip_cov_world_m2=cov,
     )
 
 
