@@ -505,6 +505,13 @@ class TrackingConfig(_Section):
         description="each tracked frame searches 1/N of the images (a stripe of rows) outside "
         "the boxes, the whole image every N frames; silhouette found there runs the full chain",
     )
+    camera_threads: int = Field(
+        2,
+        ge=1,
+        description="a tracking chain segments its cameras on this many threads at once (the "
+        "same masks; a live frame's latency, the second core being otherwise idle); 1 = one "
+        "thread. Runs without warm_start use their cores for frames ([run] threads) instead",
+    )
 
 
 class PrbmConfig(_Section):

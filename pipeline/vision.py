@@ -101,6 +101,7 @@ class VisionChain:
         # last written in (:meth:`_lend_masks`)
         self._mask_pool: dict[str, list] = {}
         self._mask_turn = 0
+        self._camera_pool = None  # [tracking] camera_threads' threads, made on first use
 
     @classmethod
     def from_config(
@@ -144,7 +145,27 @@ class VisionChain:
         """Silhouettes of the frame's images against the background (ValueError if empty)."""
         if self.background is None:
             raise ValueError("the chain has no background model: build it from a recording")
-        return segment(frame.images, self.background.for_frame(frame), self.config.segmentation)
+        return segment(
+            frame.images,
+            self.background.for_frame(frame),
+            self.config.segmentation,
+            executor=self._camera_executor(),
+        )
+
+    def _camera_executor(self):
+        """The threads that segment a tracking chain's cameras beside this one (``[tracking]
+        camera_threads``), or None: without warm_start, a run puts its cores on frames
+        (``[run] threads``), and a second level of threads would only contend with them."""
+        cfg = self.config.tracking
+        if not cfg.warm_start or cfg.camera_threads < 2 or len(self.cameras) < 2:
+            return None
+        if self._camera_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._camera_pool = ThreadPoolExecutor(
+                cfg.camera_threads - 1, thread_name_prefix="cathtrack-camera"
+            )
+        return self._camera_pool
 
     def carve(self, masks: Mapping[str, np.ndarray]) -> Cloud:
         """The visual hull of the masks by camera name on the config's grid."""
@@ -357,7 +378,12 @@ class VisionChain:
             with timer("segmentation"):
                 out = self._lend_masks(frame, tr.boxes) if lend else None
                 sil = segment(
-                    frame.images, backgrounds, self.config.segmentation, roi=tr.boxes, out=out
+                    frame.images,
+                    backgrounds,
+                    self.config.segmentation,
+                    roi=tr.boxes,
+                    out=out,
+                    executor=self._camera_executor(),
                 )
         except ValueError:
             return None

@@ -442,6 +442,39 @@ def test_roi_masks_equal_the_full_frame_masks(scene):
         assert iou(m[:, : (x0 + x1) // 2], inside) >= 0.95
 
 
+def test_cameras_on_threads_give_the_same_silhouettes_and_errors(scene):
+    # [tracking] camera_threads: every camera but the first segmented on a pool's thread while
+    # the caller does the first; the cameras are independent, so masks and figures are equal
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.segmentation import roi_around, tube_prior
+
+    r, fr = scene
+    bgs = {c: r.background(c) for c in r.cameras}
+    priors = tube_prior(r.rig, bigmag_catheter(), T_WB)
+    one = segment(fr.images, bgs, SegmentationConfig(), priors=priors)
+    roi = {c: roi_around(one.masks[c], 40) for c in r.cameras}
+    with ThreadPoolExecutor(1) as pool:
+        for box in (None, roi):
+            ref = segment(fr.images, bgs, SegmentationConfig(), priors=priors, roi=box)
+            par = segment(
+                fr.images, bgs, SegmentationConfig(), priors=priors, roi=box, executor=pool
+            )
+            assert list(par.masks) == list(ref.masks) == list(r.cameras)
+            for cam in r.cameras:
+                assert ref.masks[cam].sum() > 5000
+                assert np.array_equal(par.masks[cam], ref.masks[cam]), cam
+            assert par.quality.keys() == ref.quality.keys()
+            for k, v in ref.quality.items():  # (NaN where a figure does not apply)
+                assert par.quality[k] == v or (math.isnan(v) and math.isnan(par.quality[k])), k
+        # a bad camera's error still names it, whichever thread met it
+        for bad in r.cameras:
+            imgs = dict(fr.images)
+            imgs[bad] = np.zeros((5, 5, 7))
+            with pytest.raises(ValueError, match=f"'{bad}'"):
+                segment(imgs, bgs, SegmentationConfig(), executor=pool)
+
+
 def test_tube_prior_projects_the_base_and_scales_the_tube():
     from pipeline.segmentation import tube_prior
 

@@ -97,6 +97,29 @@ def test_warm_start_tracks_consecutive_frames_as_well_as_the_full_chain(helix):
     assert warm.max() < 0.05
 
 
+def test_camera_threads_track_exactly_as_one_thread(helix):
+    # [tracking] camera_threads = 2 (the default) segments the second camera on a thread of
+    # its own: the same tips, covariances and verdicts as one thread, frame by frame
+    rec = open_recording(helix)
+    frames = list(rec)
+    outs = {}
+    for n in (1, 2):
+        cfg = Config()
+        cfg.tracking.warm_start = True
+        cfg.tracking.camera_threads = n
+        chain = VisionChain.from_recording(rec, cfg)
+        outs[n] = [chain.process(fr) for fr in frames]
+        assert (chain._camera_executor() is None) == (n == 1)
+    for a, b in zip(outs[1], outs[2], strict=True):
+        assert a.status == b.status == "ok" and a.quality == b.quality
+        assert np.array_equal(a.fit.tip_world, b.fit.tip_world)
+        assert np.array_equal(a.fit.joints_world, b.fit.joints_world)
+        assert np.array_equal(a.tip_cov_world_m2, b.tip_cov_world_m2)
+    assert sum(int(v.metrics.get("warm_start", 0)) for v in outs[2]) == len(frames) - 1
+    # a run without warm_start puts its cores on frames: no camera threads
+    assert VisionChain.from_recording(rec, Config())._camera_executor() is None
+
+
 def test_warm_start_falls_back_when_the_catheter_leaves_the_boxes(helix):
     """The catheter reaching a box's edge (it moved out of the last silhouettes' boxes) runs
     the full chain, whose tip equals the untracked chain's."""

@@ -6,6 +6,7 @@ import functools
 import math
 import weakref
 from collections.abc import Mapping
+from concurrent.futures import Executor, wait
 
 import cv2
 import numpy as np
@@ -628,6 +629,7 @@ def segment(
     priors: Mapping[str, TubePrior] | None = None,
     roi: Mapping[str, Box | None] | None = None,
     out: Mapping[str, np.ndarray] | None = None,
+    executor: Executor | None = None,
 ) -> Silhouettes:
     """Silhouettes of every camera's image. Raises ValueError naming the camera on bad input.
 
@@ -643,7 +645,11 @@ def segment(
     ``out`` (camera -> bool H x W, all False): with ``roi``, masks are written into these
     (inside the ROI only) instead of new arrays. Why: a tracked frame's mask is a few % of the
     image, and a new 2.4 MB mask cost ~0.15 ms a camera to clear; the caller keeps the buffers
-    and clears only the box it last lent (pipeline/vision.py).
+    and clears only the box it last lent (pipeline/vision.py). ``executor``: a thread pool
+    that segments every camera but the first while this thread does the first (the cameras are
+    independent, so the result is the same; the kernels release the GIL); a live chain's
+    latency, whose second core is otherwise idle (pipeline/vision.py, ``[tracking]
+    camera_threads``).
 
     Example::
 
@@ -655,14 +661,28 @@ def segment(
         raise ValueError("segment: no images")
     if priors is None:  # BackgroundModel.for_frame's backgrounds carry the recording's priors
         priors = getattr(backgrounds, "priors", None) or None
-    masks, quality = {}, {}
-    for cam, img in images.items():
+
+    def one(cam: str):
         prior = None if priors is None else priors.get(cam)
         box = None if roi is None else roi.get(cam)
         buf = None if out is None else out.get(cam)
-        masks[cam], q = segment_one(
-            img, backgrounds.get(cam), cfg, cam, prior=prior, roi=box, out=buf
+        return segment_one(
+            images[cam], backgrounds.get(cam), cfg, cam, prior=prior, roi=box, out=buf
         )
+
+    cams = list(images)
+    if executor is None or len(cams) < 2:
+        results = [one(cam) for cam in cams]
+    else:
+        futures = [executor.submit(one, cam) for cam in cams[1:]]
+        try:
+            first = one(cams[0])
+        finally:  # an error in the first camera still waits for the others (their buffers)
+            wait(futures)
+        results = [first, *(f.result() for f in futures)]  # the first error, in camera order
+    masks, quality = {}, {}
+    for cam, (mask, q) in zip(cams, results, strict=True):
+        masks[cam] = mask
         quality[cam] = q.pop("quality")
         quality.update({f"{cam}_{k}": float(v) for k, v in q.items()})
     return Silhouettes(masks=masks, quality=quality)
