@@ -269,6 +269,23 @@ def end_offsets(sk, Pk, knots, C, D, ends: Ends, h: float, min_points: int) -> n
     return end_offsets_nb(sk, Pk, knots, C, D, float(ends.s0), float(ends.s1), float(h), min_points)
 
 
+def onto_base(knots: np.ndarray, C: np.ndarray, base_world: np.ndarray, h: float) -> np.ndarray:
+    """Step 4a': the centerline ``C`` (at ``knots``) with its start moved onto the base origin of
+    step 1 (:func:`~pipeline.fitting.march.base_origin`: the known base, or the mean of the first
+    millimetre's points about the insertion axis), the shift tapered linearly to zero over one
+    bandwidth ``h`` (m).
+
+    Why: the local quadratic's value at the edge of its window carries several times the
+    variance of its centre, and the ends' offsets (4a) correct its lateral offset, not its slope.
+    Under the thesis' 90 % noise (.2.5) on a carved cloud the centerline's start moved by 0.5 mm
+    on average, the base origin by 0.12 mm; the base joint's shift fell from 0.48 to 0.13 mm and
+    the next joints' with it (``cathtrack validate vision``, A2). Continuous in the points, as
+    both estimates are; a hard replacement of the first sample (the known base, before) put a
+    kink into the chain's first link."""
+    w = np.clip(1.0 - (knots - knots[0]) / h, 0.0, 1.0)
+    return C + np.outer(w, np.asarray(base_world, dtype=np.float64) - C[0])
+
+
 def hull_slice_centres(P, s, knots, C, D, axis: np.ndarray, h: float) -> np.ndarray:
     """Centerline re-measured in slices across ``axis`` where that is exact for a visual hull.
 

@@ -41,6 +41,7 @@ from pipeline.fitting.centerline_fit import (
     centerline_ends,
     end_offsets,
     final_centerline,
+    onto_base,
     trimmed_arc_lengths,
 )
 from pipeline.fitting.geometry import check_T
@@ -82,10 +83,13 @@ def fit_links(
     knots, C, D, h = final_centerline(sk, Pk, ends, cfg, catheter)
     # 4a. The ends' lateral offsets from their own points.
     C = end_offsets(sk, Pk, knots, C, D, ends, h, cfg.min_points)
+    # 4a'. The base end onto step 1's base origin (or the known base), on a carved cloud
+    # (a voxel size): a sparse one (ultrasound section centres) has no first millimetre to
+    # average, and a bare array keeps the local fit's end.
+    if voxel > 0 or cfg.base == "known":
+        C = onto_base(knots, C, base, h)
     # 4b. The magnet, a rigid cylinder wider than the body, joined to the body's centerline.
     C = join_magnet(P, arc.s, arc.keep, knots, C, D, ends, cfg, catheter)
-    if cfg.base == "known":
-        C[0] = T[:3, 3]
     # 5. Joints at equal arc length on the centerline.
     return linkfit_from_centerline(C, cfg, T, bandwidth_m=h)
 

@@ -313,11 +313,15 @@ def magnet_centre_nb(P, s, knots, C, rb, rm, Lm, h, step, min_points):
     if sw < min_points:
         return False, 0.0, ec, e3, e3, 0.0
     s_ref = s_w - h
+    # the quadratic continuation over 6 h (18 mm) of the body: over 4 h its extrapolation to the
+    # magnet's face carried the cloud's noise into the axis (the magnet's two joints moved 0.41
+    # mm under the thesis' 90 % noise, .2.5; 0.25 mm over 6 h), and 8 h reached round the
+    # bends of the bend sweep (a 3 mm carved tip); the silhouette refinement ends alike
     nk = knots.size
     wk = np.empty(nk)
     nz = 0
     for k in range(nk):
-        a = min(max((knots[k] - (s_ref - 4 * h)) / step, 0.0), 1.0)
+        a = min(max((knots[k] - (s_ref - 6 * h)) / step, 0.0), 1.0)
         b = min(max((s_ref - knots[k]) / step, 0.0), 1.0)
         wk[k] = a * b
         if wk[k] != 0:

@@ -102,7 +102,7 @@ def magnet_by_centroid(P, s, knots, C, catheter: Catheter, cfg: FittingConfig) -
     # crosses between the body's and the magnet's (a continuous position, not a knot); its
     # points past the body's last millimetre before the widening and within its reach, both
     # weights tapered (a hard cut takes or drops whole grid slices at once); the body continued
-    # by a quadratic fitted to the knots of [s_w - 5 h, s_w - h] from s_ref = s_w - h on; then
+    # by a quadratic fitted to the knots of [s_w - 7 h, s_w - h] from s_ref = s_w - h on; then
     # the centre and the face B(t*) on the continuation twice more: the centroid of the points
     # within the magnet's reach of the centre (5.5 mm holds its two-view hull) and in front of
     # the face plane. The arc lengths and distances that found the first centre follow the

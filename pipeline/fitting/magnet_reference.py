@@ -30,10 +30,10 @@ def magnet_by_centroid_reference(
     if w.sum() < cfg.min_points:
         return None
     c_m = (w @ P) / w.sum()
-    # the body continued by a quadratic fitted to the knots of [s_w - 5 h, s_w - h] (tapered
+    # the body continued by a quadratic fitted to the knots of [s_w - 7 h, s_w - h] (tapered
     # over a knot step at both ends), from s_ref = s_w - h on
     s_ref = s_w - h
-    wk = np.clip((knots - (s_ref - 4 * h)) / step, 0, 1) * np.clip((s_ref - knots) / step, 0, 1)
+    wk = np.clip((knots - (s_ref - 6 * h)) / step, 0, 1) * np.clip((s_ref - knots) / step, 0, 1)
     if np.count_nonzero(wk) < 4:
         return None
     coef = np.polyfit(knots - s_ref, C, 2, w=np.sqrt(wk))  # (power, axis): the three axes at once
