@@ -470,13 +470,12 @@ def _plots(out: Path, series: dict) -> list[str]:
 
 
 _NOISE_WHY = (
-    "the thesis' protocol on the cloud fitter alone, without the silhouettes: the noise-free "
-    "carved cloud's fit is itself ~0.2 mm off the truth (its 0.5 mm voxels alias along the body "
-    "in a slowly varying pattern), and even the 10 % noise dithers that pattern, so the joints "
-    "move by about the fit's own error; the chain's joints come from the silhouettes, which "
-    "the cloud's noise does not reach (A2_noise_joint_shift_chain_mm_*). On CAD-like clouds, "
-    "the thesis' own setup, the same fitter shifts the joints by 0.026 / 0.051 / 0.065 mm "
-    "(tests/test_fitting.py)"
+    "the thesis' protocol on the cloud fitter alone, without the silhouettes: the carved cloud's "
+    "0.5 mm voxels alias along the body and the noise dithers that pattern; the largest shifts "
+    "are the magnet's two joints (its axis is the body's continuation, pipeline/fitting/magnet.py) "
+    "and the base joint (the first millimetre's points, pipeline/fitting/march.py). The chain's "
+    "joints come from the silhouettes, which the cloud's noise does not reach "
+    "(A2_noise_joint_shift_chain_mm_*)"
 )
 WHY = {
     "A1_radius_global_err_pct": "the joints' circle; the refined centerline's own circle is "
