@@ -19,7 +19,9 @@ costs outside the chain.
 pair, median over the recording, one thread, measured in the same run. ``chain_ms_roi``: the
 same with frame-to-frame tracking (``[tracking] warm_start``: segmentation in the last
 silhouettes' boxes, refinement from the last shape, no carving or cloud fit), or with the config
-``--roi-config C.toml``. The sessions run the tracking chain, as ``cathtrack live`` does.
+``--roi-config C.toml``, on one thread (``camera_threads = 1``). The sessions run the tracking
+chain as ``cathtrack live`` does, its second camera on a thread of its own
+(``chain_ms_roi_camera_threads``: that chain's wall time, measured the same way).
 
 ``model_*_latency_ms_<rate>fps`` / ``model_drop_fraction_<rate>fps``: the replay modelled on the
 tracking chain's per-pair CPU times (each pair on a core of its own, the session's queue of 2):
@@ -179,11 +181,17 @@ def main() -> None:
     roi_config = Config.load(args.roi_config) if args.roi_config is not None else Config()
     if args.roi_config is None:
         roi_config.tracking.warm_start = True
-    roi_chain = VisionChain.from_recording(src.rec, roi_config)
+    # one core, as issue 15's target: the second camera on the calling thread too
+    one_core = roi_config.model_copy(deep=True)
+    one_core.tracking.camera_threads = 1
+    roi_chain = VisionChain.from_recording(src.rec, one_core)
     roi_per_frame: list[float] = []
     roi_full: list[bool] = []
     roi_ms, roi_cpu = chain_ms(roi_chain, frames, args.repeats, roi_per_frame, roi_full)
-    chain = roi_chain  # the sessions run the live chain
+    # the sessions run the live chain: its cameras on [tracking] camera_threads threads
+    chain = VisionChain.from_recording(src.rec, roi_config)
+    chain.process(first_frame(src.rec), NullLogger())
+    threads_ms, _ = chain_ms(chain, frames, args.repeats)
     print(f"{args.recording.name}: {len(frames)} decoded {w}x{h} pairs")
     print(
         f"chain per decoded pair: full {full_ms:.1f} ms (CPU {full_cpu:.1f}), "
@@ -197,6 +205,11 @@ def main() -> None:
     res["load_average"] = float(load) if load != "?" else None
     res["chain_cpu_ms_roi_p99"] = float(np.percentile(roi_per_frame, 99))
     res["chain_roi_full_frames"] = int(sum(roi_full))  # of len(roi_full) tracked-chain calls
+    res["chain_ms_roi_camera_threads"] = threads_ms
+    print(
+        f"tracking chain with its cameras on {roi_config.tracking.camera_threads} threads "
+        f"(as the sessions run it): {threads_ms:.1f} ms wall"
+    )
     for rate in (30, 60):
         p50, p99, drop = modelled_latency_ms(roi_per_frame, rate)
         res[f"model_p50_latency_ms_{rate}fps"], res[f"model_p99_latency_ms_{rate}fps"] = p50, p99

@@ -14,8 +14,10 @@ protocols that perturb what flows between them (noise on the cloud, on the outli
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
@@ -160,12 +162,14 @@ class VisionChain:
         if not cfg.warm_start or cfg.camera_threads < 2 or len(self.cameras) < 2:
             return None
         if self._camera_pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._camera_pool = ThreadPoolExecutor(
-                cfg.camera_threads - 1, thread_name_prefix="cathtrack-camera"
-            )
+            self._camera_pool = _CameraThreads(cfg.camera_threads - 1)
         return self._camera_pool
+
+    @property
+    def camera_cpu_s(self) -> float:
+        """CPU seconds the camera threads have spent so far (a live session counts them in the
+        chain's CPU); 0 without camera threads."""
+        return 0.0 if self._camera_pool is None else self._camera_pool.cpu_s
 
     def carve(self, masks: Mapping[str, np.ndarray]) -> Cloud:
         """The visual hull of the masks by camera name on the config's grid."""
@@ -587,6 +591,30 @@ class _Track:
     fit: LinkFit  # its final (refined) shape
     boxes: dict[str, tuple[int, int, int, int]]  # per camera (x0, y0, x1, y1) px
     since_full: int  # frames tracked since the last full-chain frame (the search's stripe)
+
+
+class _CameraThreads(Executor):
+    """The worker threads of ``[tracking] camera_threads`` and the CPU seconds their tasks took
+    (``time.thread_time`` in the worker: the caller's own clock does not see them)."""
+
+    def __init__(self, workers: int) -> None:
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="cathtrack-camera")
+        self._lock = threading.Lock()
+        self.cpu_s = 0.0
+
+    def submit(self, fn, /, *args, **kwargs):
+        def timed():
+            c0 = time.thread_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                with self._lock:
+                    self.cpu_s += time.thread_time() - c0
+
+        return self._pool.submit(timed)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
 
 
 def _grown_box(mask: np.ndarray, margin_px: int) -> tuple[int, int, int, int] | None:

@@ -110,6 +110,7 @@ def test_camera_threads_track_exactly_as_one_thread(helix):
         chain = VisionChain.from_recording(rec, cfg)
         outs[n] = [chain.process(fr) for fr in frames]
         assert (chain._camera_executor() is None) == (n == 1)
+        assert (chain.camera_cpu_s > 0) == (n == 2)  # the threads' CPU, which a session counts
     for a, b in zip(outs[1], outs[2], strict=True):
         assert a.status == b.status == "ok" and a.quality == b.quality
         assert np.array_equal(a.fit.tip_world, b.fit.tip_world)

@@ -228,7 +228,8 @@ class _Counts:
 
 # Where a pair's CPU goes (live_summary.json "cpu_ms_per_pair"): on the acquisition thread the
 # source's own work (decoding, copying a camera buffer), pairing and field matching, handing the
-# pair to the recorder and the queue; on the main thread the chain, building and sending the
+# pair to the recorder and the queue; on the main thread the chain (its camera threads
+# included, VisionChain.camera_cpu_s), building and sending the
 # tip message, the Foxglove view; the recorder's thread.
 CPU_STAGES = ("source", "pairing_field", "queue", "chain", "publish", "view", "record")
 
@@ -432,9 +433,10 @@ def run_session(
             except QueueClosed:
                 break
             counts.wait_ns.append(time.time_ns() - fr.t_ns)
-            t0, c0 = time.perf_counter(), time.thread_time()
+            t0, c0, k0 = time.perf_counter(), time.thread_time(), chain.camera_cpu_s
             out_v = chain.process(fr, NullLogger())
             c1 = time.thread_time()
+            counts.cpu_s["chain"] += chain.camera_cpu_s - k0  # its camera threads' share
             counts.chain_s.append(time.perf_counter() - t0)
             t_done = time.time_ns()
             msg = tip_message(
