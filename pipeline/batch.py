@@ -189,6 +189,13 @@ def sequence_and_finish(recording_path: str, run_dir: str, config: Config, *chun
     c0 = time.process_time()
     _size_thread_pools()
     vision = [v for outputs, *_ in chunks for v in outputs]
+    # the tip covariance's nuisance terms pooled in frame order, as run_recording does
+    # (pipeline/vision.py pooled_tip_covariance): the chunks' frames are independent
+    from pipeline.uncertainty import NuisancePool
+    from pipeline.vision import pooled_tip_covariance
+
+    pool = NuisancePool()
+    vision = [pooled_tip_covariance(pool, v) for v in vision]
     vision_s = float(sum(c[1] for c in chunks))
     vision_cpu_s = float(sum(c[4] for c in chunks))
     first_start = min(c[2] for c in chunks)

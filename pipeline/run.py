@@ -41,7 +41,8 @@ from pipeline.runfolder import (
     finish_run,
 )
 from pipeline.types import FrameResult, LinkFit, VisionOutput
-from pipeline.vision import VisionChain
+from pipeline.uncertainty import NuisancePool
+from pipeline.vision import VisionChain, pooled_tip_covariance
 
 _log = logging.getLogger("cathtrack")
 
@@ -95,6 +96,9 @@ def run_recording(
                 with _progress(rec, progress, "vision") as advance:
                     frames = _prefetched(rec)
                     outputs = _vision_pass(chain, frames, logger, n_threads)
+                    # the tip covariance's nuisance terms pooled in frame order (the same
+                    # whatever the threads; pipeline/vision.py pooled_tip_covariance)
+                    pool = NuisancePool()
                     try:
                         for item, calls in outputs:
                             # A signal waits for the frame's end: a frame is logged whole or not
@@ -106,6 +110,7 @@ def run_recording(
                                 else:  # a worker's output, its logging in the frame's order
                                     v = item
                                     calls.replay(logger)
+                                v = pooled_tip_covariance(pool, v)
                                 log_vision(logger, v)
                                 vision.append(v)
                                 if end_frame is not None:

@@ -74,13 +74,17 @@ from pipeline.tip_kernels import cracks_words_nb, similarity_part_nb, tip_gauss_
 from pipeline.tip_views import refit_with_view_shifts, shift_prior_px2
 from pipeline.types import Catheter, LinkFit
 from pipeline.uncertainty import (
+    MISFIT_NULL_SD_PX2,
+    Nuisance,
     calibration_covariance,
     correlation_time,
     local_scatter,
-    misfit_information,
+    misfit_terms,
     offset_covariance,
     pixel_calibration_jacobian,
 )
+
+_SQRT2 = float(np.sqrt(2.0))  # sd of chi2_1 - 1: a normalised offset estimate without offset
 
 _FIT_DILATION = False
 _COMPILED_LOOP = True  # the Gauss-Newton loop by pipeline/tip_kernels.py (tests compare)
@@ -127,6 +131,9 @@ class TipRefinement:
     # per camera (dx, dy) px: the image shift fitted to that view (pipeline/tip_views.py);
     # empty where the views agreed and one pose fitted both
     view_shift_px: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    # the misfit's and offsets' raw estimates behind cov_world_m2's positive-part terms
+    # (pipeline/uncertainty.py Nuisance), which a sequence pools over its frames
+    nuisance: tuple = ()
 
 
 _PHI = np.linspace(0.0, 2.0 * np.pi, _N_RIM, endpoint=False)
@@ -542,6 +549,7 @@ def _refine_tip_once(
         triangulated=triangulated,
         dilation_px=dict(dilation),
         view_shift_px={n: (float(v[0]), float(v[1])) for n, v in view_shift.items()},
+        nuisance=parts.get("nuisance", ()),
     )
 
 
@@ -787,7 +795,9 @@ def _covariance(
     the noise window (``_NOISE_WINDOW``) measured from the residuals' lag products, by the sandwich
     ``H^-1 (sum_c w_c^2 sigma_s,c^2 J_c^T K J_c) H^-1``; and each view's common outline offset
     (a threshold off a blurred edge's middle), unless the fit already has it (``dilation``).
-    ``parts``: a dict that receives the calibration's share (5, 5) as ``"calibration"``."""
+    ``parts``: a dict that receives the calibration's share (5, 5) as ``"calibration"`` and
+    the misfit's and offsets' raw estimates (the tip's 3 x 3 block) as ``"nuisance"``
+    (pipeline/uncertainty.py ``Nuisance``: what a sequence pools, ``NuisancePool``)."""
     H = np.zeros((5, 5))
     rows = {}
     for n in names:
@@ -798,21 +808,32 @@ def _covariance(
     D = np.array([1.0, 1.0, 1.0, 1.0 / length, 1.0 / length])
     Hinv = D[:, None] * np.linalg.inv(D[:, None] * H * D[None, :]) * D[None, :]
     cov = Hinv.copy()
+    nuisance = []  # the positive-part terms before their positive part (NuisancePool)
     if residuals is not None:
-        M = np.zeros((5, 5))
         for n in names:
             order = lin[n][2]
             Jo = rows[n][order]
             # the view's block of the fit's hat matrix is (w J H^-1) J^T: what it absorbs
-            M += wts[n] ** 2 * misfit_information(
+            s2, gram = misfit_terms(
                 Jo, residuals[n][order], _NOISE_WINDOW, hat_rows=wts[n] * Jo @ Hinv
             )
-        cov += Hinv @ M @ Hinv
+            unit = Hinv @ (wts[n] ** 2 * gram) @ Hinv
+            if s2 > 0.0:
+                cov += s2 * unit
+            nuisance.append(Nuisance(f"misfit:{n}", s2, MISFIT_NULL_SD_PX2, unit[:3, :3].copy()))
         if not dilation:
-            cov += offset_covariance(
+            a2, v, S = offset_covariance(
                 [rows[n] for n in names], [wts[n] for n in names],
-                [residuals[n] for n in names], Hinv, D,
+                [residuals[n] for n in names], Hinv, D, raw=True,
             )  # fmt: skip
+            for c, n in enumerate(names):
+                if not v[c] > 0.0:
+                    continue
+                unit = v[c] * np.outer(S[:, c], S[:, c])
+                x = float(a2[c] / v[c] - 1.0)  # chi2_1 - 1 without an offset
+                if x > 0.0:
+                    cov += x * unit
+                nuisance.append(Nuisance(f"offset:{n}", x, _SQRT2, unit[:3, :3].copy()))
     cal = None
     for n in names:
         Sigma = calibration_covariance(cameras[n])
@@ -826,4 +847,6 @@ def _covariance(
         cal = part if cal is None else cal + part
     if parts is not None and cal is not None:
         parts["calibration"] = 0.5 * (cal + cal.T)
+    if parts is not None:
+        parts["nuisance"] = tuple(nuisance)
     return 0.5 * (cov + cov.T)

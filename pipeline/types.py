@@ -190,6 +190,9 @@ class VisionOutput:
     quality: Quality = "ok"  # of a tracked frame (status "ok"); see Quality
     quality_reason: str = ""  # why not "ok" ("; "-joined), empty when ok
     tip_cov_world_m2: np.ndarray | None = None  # (3, 3) covariance of the vision tip, m^2
+    # the raw estimates behind tip_cov_world_m2's positive-part terms (pipeline/uncertainty.py
+    # Nuisance), which the run pools over the frames (pipeline/vision.py pooled_tip_covariance)
+    tip_nuisance: tuple = ()
 
 
 @dataclass(frozen=True)

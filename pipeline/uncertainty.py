@@ -43,7 +43,9 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -286,6 +288,12 @@ def systematic_misfit_variance(
 
 def _misfit_variance(r, w, rows, hat_rows, KJ, first_lag) -> float:
     """:func:`systematic_misfit_variance` with ``KJ = K rows`` given (or None: no rows)."""
+    return max(_misfit_variance_raw(r, w, rows, hat_rows, KJ, first_lag), 0.0)
+
+
+def _misfit_variance_raw(r, w, rows, hat_rows, KJ, first_lag) -> float:
+    """The method-of-moments estimate of :func:`_misfit_variance` before its positive part
+    (unbiased; negative where the lag products fall below what the noise gives)."""
     n = r.size
     if first_lag is None:
         first_lag = max(3, correlation_length(r))
@@ -303,7 +311,7 @@ def _misfit_variance(r, w, rows, hat_rows, KJ, first_lag) -> float:
 
 @njit(cache=True, nogil=True)
 def _misfit_moments_nb(r, Q, KJ, QJKJ, k0, w, absorbed):
-    """sum_k g_k a_k / sum_k a_k^2 (>= 0) over lags k0..w-1 (compiled: why, ~20 lags of a
+    """sum_k g_k a_k / sum_k a_k^2 (raw: not clamped at 0) over lags k0..w-1 (compiled: why, ~20 lags of a
     few small NumPy reductions each were ~1 ms a frame)."""
     n, p = r.size, Q.shape[1]
     num, den = 0.0, 0.0
@@ -322,9 +330,9 @@ def _misfit_moments_nb(r, Q, KJ, QJKJ, k0, w, absorbed):
             a += pkp - pk
         num += g * a
         den += a * a
-    if den <= 0.0 or num <= 0.0:
+    if den <= 0.0:
         return 0.0
-    return num / den
+    return num / den  # raw (may be negative: no systematic misfit); callers take the part > 0
 
 
 def misfit_information(
@@ -338,13 +346,27 @@ def misfit_information(
     (``hat_rows``: the view's ``w J H^-1`` in the same order, for the fit's absorption) and K
     the triangle over ``window``; rows J (N, p) and residuals (N,) ordered along the
     outline."""
+    s2, gram = misfit_terms(J_ordered, residuals_ordered, window, hat_rows)
+    return max(s2, 0.0) * gram
+
+
+def misfit_terms(
+    J_ordered: np.ndarray,
+    residuals_ordered: np.ndarray,
+    window: int,
+    hat_rows: np.ndarray | None = None,
+) -> tuple[float, np.ndarray]:
+    """``(s2, J^T K J)``: :func:`misfit_information` before its positive part, i.e. the raw
+    (unbiased, possibly negative) estimate ``s2`` of the systematic misfit's variance (px^2)
+    and the matrix it multiplies; ``max(s2, 0) J^T K J`` is :func:`misfit_information`.
+    The raw value is what :class:`NuisancePool` averages over frames."""
     J = np.ascontiguousarray(J_ordered, dtype=np.float64)
     r = np.ascontiguousarray(residuals_ordered, dtype=np.float64).ravel()
     KJ = triangle_filter(J, int(window))  # once, for the estimate and the sandwich
-    s2 = _misfit_variance(r, int(window), J, hat_rows, KJ if hat_rows is not None else None, None)
-    if s2 <= 0.0:
-        return np.zeros((J.shape[1], J.shape[1]))
-    return s2 * (J.T @ KJ)
+    s2 = _misfit_variance_raw(
+        r, int(window), J, hat_rows, KJ if hat_rows is not None else None, None
+    )
+    return float(s2), J.T @ KJ
 
 
 def offset_covariance(
@@ -354,7 +376,9 @@ def offset_covariance(
     H_inv: np.ndarray,
     scale: np.ndarray,
     prior_px: float = 1.0,
-) -> np.ndarray:
+    *,
+    raw: bool = False,
+):
     """Covariance (p, p) that each view's unknown common outline offset (px) adds to a
     weighted least-squares pose with rows J_c (N_c, p) (``d residual / d pose``), weights
     w_c (1 / px^2), final residuals r_c (N_c,) px and covariance ``H_inv`` (p, p).
@@ -363,7 +387,10 @@ def offset_covariance(
     ``prior_px`` keeps a view whose offset the pose can mimic, e.g. seen end-on, at none);
     each offset's variance is its estimate squared less the estimate's own variance (>= 0);
     the pose moves by ``S_c = -H^-1 w_c J_c^T 1`` per pixel of view c's offset. ``scale``
-    (p,): the columns' scale in the joint solve (for its conditioning)."""
+    (p,): the columns' scale in the joint solve (for its conditioning). ``raw``: instead,
+    ``(a2, v, S)`` per view: the offset's estimate squared, its estimation variance and the
+    pose's sensitivity S (p, k), so that the covariance is ``sum_c (a2_c - v_c)_+ S_c S_c^T``
+    (what :class:`NuisancePool` averages over frames)."""
     k = len(J_by_view)
     p = H_inv.shape[0]
     # the joint system's normal equations in blocks (pose scaled by ``scale``, then the
@@ -386,9 +413,12 @@ def offset_covariance(
     try:
         Minv = np.linalg.inv(M)
     except np.linalg.LinAlgError:
-        return np.zeros((p, p))
+        return np.zeros((p, p)) if not raw else (np.zeros(k), np.zeros(k), S)
     a = (Minv @ rhs)[p:]
-    var = np.maximum(a * a - np.diag(Minv)[p:], 0.0)
+    v = np.diag(Minv)[p:].copy()
+    if raw:
+        return a * a, v, S
+    var = np.maximum(a * a - v, 0.0)
     return (S * var) @ S.T
 
 
@@ -431,6 +461,28 @@ def length_covariance(
     return np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
 
 
+def length_nuisance(
+    length_residual_m: float,
+    axis_world: np.ndarray,
+    cov_world_m2: np.ndarray,
+    *,
+    isotropic: bool = False,
+) -> Nuisance:
+    """:func:`length_covariance` before its positive part, for :class:`NuisancePool`: the
+    value ``l^2 / V - 1`` (``V = 2 s_a^2``, the variance ``l`` has without a missed error:
+    chi2_1 - 1, null sd sqrt 2) and the unit ``V u u^T`` (``V I`` where ``isotropic``), so
+    that ``max(value, 0) unit_m2`` is :func:`length_covariance`."""
+    u = np.asarray(axis_world, dtype=np.float64).reshape(3)
+    C = np.asarray(cov_world_m2, dtype=np.float64)
+    uu = float(u @ u)
+    V = 2.0 * float(u @ C @ u) / uu
+    if not V > 0.0:
+        return Nuisance("length", float("nan"), math.sqrt(2.0), np.zeros((3, 3)))
+    x = float(length_residual_m) ** 2 / V - 1.0
+    unit = V * np.eye(3) if isotropic else (V / uu) * np.outer(u, u)
+    return Nuisance("length", x, math.sqrt(2.0), unit)
+
+
 def calibration_covariance(camera: Camera) -> np.ndarray | None:
     """The 10 x 10 covariance of ``[dfx, dfy, dcx, dcy, w, dt]`` from the camera's calibration
     sigmas (diagonal; an unknown sigma counts as zero), or None if the rig gave none."""
@@ -471,8 +523,98 @@ def pixel_calibration_jacobian(camera: Camera, point_world: np.ndarray) -> np.nd
     return G
 
 
+# -- pooling the nuisance estimates over a sequence's frames ------------------------------------
+
+# the clean renders' spread of a view's raw misfit estimate (px^2; sd 0.0063-0.0082 px^2 over
+# the 40 frames of each clean condition of `cathtrack validate imaging`); the raw offset and
+# length estimates are normalised (x = a^2 / v - 1, chi2_1 - 1 without an effect: sd sqrt 2)
+MISFIT_NULL_SD_PX2 = 0.007
+POOL_ALPHA = 0.2  # weight of the newest frame in the running mean (~10 frames' memory)
+POOL_OWN_SIGMAS = 3.0  # a frame's own estimate beyond this many null sds takes over
+
+
+@dataclass(frozen=True)
+class Nuisance:
+    """One positive-part term of the tip's covariance, before its positive part: the frame's
+    raw (unbiased, possibly negative) estimate ``value`` of the nuisance's variance, its
+    standard deviation ``null_sd`` where the nuisance is absent, and ``unit_m2`` (3, 3), the
+    tip covariance per unit of ``value``. The frame's own term is ``max(value, 0) unit_m2``.
+    ``key`` names the nuisance (``"misfit:top"``, ``"offset:side"``, ``"length"``) so that a
+    sequence's frames can pool it (:class:`NuisancePool`)."""
+
+    key: str
+    value: float
+    null_sd: float
+    unit_m2: np.ndarray
+
+
+def own_terms(terms: Sequence[Nuisance]) -> np.ndarray:
+    """``sum max(value, 0) unit_m2`` (3, 3): what the frame's own estimates add."""
+    out = np.zeros((3, 3))
+    for t in terms:
+        if t.value > 0.0:
+            out = out + t.value * t.unit_m2
+    return out
+
+
+class NuisancePool:
+    """Each nuisance's estimate pooled over the frames of a sequence, in frame order.
+
+    Why: the positive part ``(x)_+`` of one frame's unbiased estimate ``x`` of a variance is
+    biased where the effect is absent (for ``x = s (Z^2 - 1)``, ``E[(x)_+] = 2 phi(1) s =
+    0.48 s``), so on clean frames the misfit, offset and length terms add about the noise's
+    own variance again (mean NEES 1.3-1.6 instead of 3 on ``cathtrack validate imaging``);
+    dropping or thresholding them per frame loses the small, real effects of a shadow or a
+    snapshot background, which one frame cannot tell from noise (coverage 90 -> 70-82 %).
+    Those effects persist from frame to frame, so their variance is estimated from the
+    sequence: the running mean ``m`` of the raw estimates (an exponentially weighted mean,
+    the newest frame weighing ``alpha``: ~10 frames' memory), whose positive part has a
+    null bias ~sqrt(alpha / (2 - alpha)) = 0.33 times one frame's (an empirical-Bayes
+    estimate of the variance shared by the frames). A frame whose own estimate is beyond
+    ``own_sigmas`` null standard deviations (a sudden occluder, a tool entering) keeps it:
+    ``max((m)_+, x)``. The first frame of a nuisance has only its own estimate.
+
+    Measured on `cathtrack validate imaging` (40 frames, the default config): shadow 90 ->
+    95 % (NEES 3.7 -> 2.9), the snapshot background 92 -> 98 % (4.5 -> 3.4), low contrast
+    85 -> 88 %, the other rig 100 -> 98 %, clean 1.6 -> 1.8 (README). Results depend on the
+    frames' order only, never on how many threads tracked them: callers apply it to the
+    outputs in frame order (:func:`pooled_output`)."""
+
+    def __init__(self, alpha: float = POOL_ALPHA, own_sigmas: float = POOL_OWN_SIGMAS) -> None:
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(f"NuisancePool: alpha must be in (0, 1], got {alpha}")
+        self.alpha = float(alpha)
+        self.own_sigmas = float(own_sigmas)
+        self._mean: dict[str, float] = {}
+
+    def update(self, terms: Sequence[Nuisance]) -> np.ndarray:
+        """The pooled terms' covariance (3, 3) m^2 for this frame, the pool updated with it."""
+        out = np.zeros((3, 3))
+        for t in terms:
+            x = float(t.value)
+            if not math.isfinite(x):
+                continue
+            m = self._mean.get(t.key)
+            m = x if m is None else (1.0 - self.alpha) * m + self.alpha * x
+            self._mean[t.key] = m
+            v = max(m, 0.0)
+            if x > self.own_sigmas * t.null_sd:
+                v = max(v, x)
+            if v > 0.0:
+                out = out + v * t.unit_m2
+        return out
+
+    def covariance(self, cov_m2: np.ndarray, terms: Sequence[Nuisance]) -> np.ndarray:
+        """The frame's covariance (3, 3) with its own terms replaced by the pooled ones."""
+        C = np.asarray(cov_m2, dtype=np.float64) - own_terms(terms) + self.update(terms)
+        return 0.5 * (C + C.T)
+
+
 __all__ = [
     "CHI2_3_95",
+    "MISFIT_NULL_SD_PX2",
+    "Nuisance",
+    "NuisancePool",
     "binomial_interval",
     "calibration_covariance",
     "chi2_3_quantile",
@@ -480,10 +622,13 @@ __all__ = [
     "correlation_time",
     "coverage",
     "length_covariance",
+    "length_nuisance",
     "local_scatter",
     "misfit_information",
+    "misfit_terms",
     "nees",
     "offset_covariance",
+    "own_terms",
     "pixel_calibration_jacobian",
     "systematic_misfit_variance",
     "triangle_filter",

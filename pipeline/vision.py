@@ -36,7 +36,7 @@ from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
-from pipeline.uncertainty import length_covariance
+from pipeline.uncertainty import NuisancePool, length_covariance, length_nuisance
 
 
 class StageTimer:
@@ -675,6 +675,7 @@ def _output(
         quality=judged.quality,
         quality_reason=judged.reason,
         tip_cov_world_m2=cov,
+        tip_nuisance=() if cov is None else _tip_nuisance(tip, fit, judged, length_ref),
     )
 
 
@@ -703,17 +704,50 @@ def _tip_cov(
     if cov is None or not np.allclose(fit.tip_world, tip.tip_world, rtol=0, atol=1e-9):
         return None
     cov = np.asarray(cov, dtype=np.float64)
+    length = _length_residual(fit, judged, length_ref)
+    if length is None:
+        return cov
+    residual_m, isotropic = length
+    return cov + length_covariance(residual_m, tip.direction_world, cov, isotropic=isotropic)
+
+
+def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | None:
+    """(the fitted length's error from the known base (m), whether a stretch is missing) for
+    :func:`_tip_cov`, or None without the frame's length check."""
     length_err_mm = None if judged is None else judged.metrics.get("length_err_mm")
     if length_ref is None or length_err_mm is None or not math.isfinite(length_err_mm):
-        return cov
+        return None
     T, tol_m = length_ref
     C = fit.joints_world if fit.centerline_world is None else fit.centerline_world
     b, t, z = C[0].tolist(), T[:3, 3].tolist(), T[:3, 2].tolist()
     hidden_m = sum((b[i] - t[i]) * z[i] for i in range(3))
     residual_m = 1e-3 * float(length_err_mm) + hidden_m
-    return cov + length_covariance(
-        residual_m, tip.direction_world, cov, isotropic=residual_m < -tol_m
-    )
+    return residual_m, residual_m < -tol_m
+
+
+def _tip_nuisance(tip, fit: LinkFit, judged, length_ref) -> tuple:
+    """The raw estimates behind the positive-part terms of :func:`_tip_cov` (the outline's
+    misfit and offsets from pipeline/tip.py, the length term here), for a sequence's
+    :class:`pipeline.uncertainty.NuisancePool` (:func:`pooled_tip_covariance`)."""
+    terms = tuple(getattr(tip, "nuisance", ()) or ())
+    length = _length_residual(fit, judged, length_ref)
+    if length is not None:
+        cov = np.asarray(tip.cov_world_m2, dtype=np.float64)
+        terms += (length_nuisance(length[0], tip.direction_world, cov, isotropic=length[1]),)
+    return terms
+
+
+def pooled_tip_covariance(pool: NuisancePool, out: VisionOutput) -> VisionOutput:
+    """``out`` with its tip covariance's positive-part terms pooled over the sequence's
+    frames so far (pipeline/uncertainty.py :class:`NuisancePool`). Call it on every frame's
+    output in frame order (``cathtrack run``, ``batch``, ``live`` and the validation
+    protocols do), one pool per recording: the result depends on the frames' order, never
+    on how many threads tracked them. The frame's quality stays the one judged on its own
+    covariance (``[quality] tip_reach_m``: a frame's doubt is its own); the pooled one is
+    what the frame reports and the observers use."""
+    if out.status != "ok" or out.tip_cov_world_m2 is None or not out.tip_nuisance:
+        return out
+    return replace(out, tip_cov_world_m2=pool.covariance(out.tip_cov_world_m2, out.tip_nuisance))
 
 
 def _tip_from_images(masks, cameras, cat, fit, tip_error: str):
@@ -757,4 +791,5 @@ __all__ = [
     "VisionTrace",
     "dropped_output",
     "gradient_force",
+    "pooled_tip_covariance",
 ]

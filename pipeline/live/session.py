@@ -48,6 +48,8 @@ from pipeline.live.sources import Source
 from pipeline.logger import NullLogger
 from pipeline.segmentation import BackgroundModel
 from pipeline.types import Catheter, Frame
+from pipeline.uncertainty import NuisancePool
+from pipeline.vision import pooled_tip_covariance
 
 SUMMARY_NAME = "live_summary.json"
 TIPS_NAME = "live_tips.csv"
@@ -417,6 +419,8 @@ def run_session(
         gc.freeze()
         frozen = True
         wall0, cpu0 = time.monotonic(), _process_cpu_s()
+        # the tip covariance's nuisance terms pooled over the frames, as in a run
+        pool = NuisancePool()
         acq.start()
         while True:
             if signalled:
@@ -433,7 +437,7 @@ def run_session(
                 break
             counts.wait_ns.append(time.time_ns() - fr.t_ns)
             t0, c0 = time.perf_counter(), time.thread_time()
-            out_v = chain.process(fr, NullLogger())
+            out_v = pooled_tip_covariance(pool, chain.process(fr, NullLogger()))
             c1 = time.thread_time()
             counts.chain_s.append(time.perf_counter() - t0)
             t_done = time.time_ns()

@@ -85,8 +85,9 @@ def calibration_draws(recording: Path, config, seed: int = 0) -> dict | None:
     from pipeline.recording import open_recording
     from pipeline.segmentation.background import BackgroundModel
     from pipeline.simulate.imaging_render import true_rig_of
+    from pipeline.uncertainty import NuisancePool
     from pipeline.validate.imaging import perfect_method_tips
-    from pipeline.vision import VisionChain
+    from pipeline.vision import VisionChain, pooled_tip_covariance
 
     true_rig = true_rig_of(recording)
     if true_rig is None:
@@ -97,6 +98,7 @@ def calibration_draws(recording: Path, config, seed: int = 0) -> dict | None:
         return None
     bg = BackgroundModel.from_recording(rec, config.segmentation)
     rows, bound_mm, ours_mm = [], [], []  # bound and ours per tracked frame (nan: dropped)
+    pool = NuisancePool()  # the covariance's nuisance terms pooled in frame order, as a run
     for frame in rec:
         # one draw per frame, its own seed (the frame's index and the protocol's seed)
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 13, 5, int(frame.index)]))
@@ -110,7 +112,7 @@ def calibration_draws(recording: Path, config, seed: int = 0) -> dict | None:
             BackgroundModel(bg.backgrounds, bg.notes),
             cameras=rec.cameras,
         )
-        out = chain.process(frame)
+        out = pooled_tip_covariance(pool, chain.process(frame))
         truth = None if frame.truth is None else np.asarray(frame.truth.tip_world, np.float64)
         rows.append(_row(out, truth))
         if truth is None:
