@@ -45,7 +45,9 @@ this module fits the magnet directly to them:
   :mod:`pipeline.uncertainty`), plus the rig's calibration uncertainty where the rig file gives
   it (``Camera.sigma_*``), propagated through the fit, plus two errors of the outline that its
   noise does not describe, measured in the frame: the residuals' systematic (smooth) misfit
-  and each view's common outline offset (issue 13, item 5; :func:`_covariance`).
+  and each view's common outline offset (issue 13, item 5; :func:`_covariance`). Their raw
+  (not positive-parted) estimates are kept in ``nuisance``, which a run pools over its frames
+  (pipeline/uncertainty.py ``NuisancePool``).
 
 The starting pose is the link fit's tip and last link direction. Measured (helix scenario,
 40 frames spread over its 1640, segmented masks): tip error RMS 0.73 mm (max 2.36) for the link

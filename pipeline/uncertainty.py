@@ -35,6 +35,16 @@
   length from the known base measures the tip's along-axis error; its square less the
   variance the covariance already gives it and the body's own (the positive part) is added
   along the axis, and along every axis where a stretch of the body is missing.
+* :class:`Nuisance` and :class:`NuisancePool`: those three terms are each the positive part
+  of one frame's unbiased estimate of a variance, ``(x)_+``, which is biased where the effect
+  is absent (``E[(x)_+] = 2 phi(1) s = 0.48 s`` for ``x = s (Z^2 - 1)``): on clean frames
+  they added about the noise's own variance again (mean NEES 1.3-1.6 on ``cathtrack validate
+  imaging``). The effects they model persist from frame to frame (a shadow, a snapshot
+  background, a blur), so a run pools each one's raw estimate over the frames in frame order
+  (a running mean; its positive part; a frame's own estimate where it is significant), which
+  cuts that bias by a third where nothing is there (0.48 s -> 0.32 s, Monte Carlo) and keeps
+  the small real effects one frame cannot tell from noise (pipeline/vision.py
+  ``pooled_tip_covariance``).
 * :func:`calibration_covariance` and :func:`pixel_calibration_jacobian`: the rig file's
   optional 1-sigma calibration uncertainties of a camera (``Camera.sigma_*``) as a covariance of
   the ten parameters ``[dfx, dfy, dcx, dcy (px), w (3, rad), dt (3, m)]`` (camera frame:
@@ -568,17 +578,22 @@ class NuisancePool:
     snapshot background, which one frame cannot tell from noise (coverage 90 -> 70-82 %).
     Those effects persist from frame to frame, so their variance is estimated from the
     sequence: the running mean ``m`` of the raw estimates (an exponentially weighted mean,
-    the newest frame weighing ``alpha``: ~10 frames' memory), whose positive part has a
-    null bias ~sqrt(alpha / (2 - alpha)) = 0.33 times one frame's (an empirical-Bayes
-    estimate of the variance shared by the frames). A frame whose own estimate is beyond
+    the newest frame weighing ``alpha``: ~10 frames' memory; an empirical-Bayes estimate of
+    the variance the frames share), whose positive part has a null bias of 0.19 s (its sd is
+    sqrt(alpha / (2 - alpha)) = 0.33 times one frame's). A frame whose own estimate is beyond
     ``own_sigmas`` null standard deviations (a sudden occluder, a tool entering) keeps it:
-    ``max((m)_+, x)``. The first frame of a nuisance has only its own estimate.
+    ``max((m)_+, x)``, which adds 0.13 s where nothing is there (chi2_1 beyond 5.2: 2 % of the
+    frames); in all 0.32 s against one frame's 0.48 s (tests/test_uncertainty.py). The first
+    frame of a nuisance has only its own estimate.
 
-    Measured on `cathtrack validate imaging` (40 frames, the default config): shadow 90 ->
-    95 % (NEES 3.7 -> 2.9), the snapshot background 92 -> 98 % (4.5 -> 3.4), low contrast
-    85 -> 88 %, the other rig 100 -> 98 %, clean 1.6 -> 1.8 (README). Results depend on the
-    frames' order only, never on how many threads tracked them: callers apply it to the
-    outputs in frame order (:func:`pooled_output`)."""
+    Measured on ``cathtrack validate imaging`` (40 frames, the default config; coverage /
+    mean NEES, per frame -> pooled): shadow 90 % / 3.7 -> 95 % / 2.9, the snapshot background
+    92 % / 4.5 -> 98 % / 3.4, low contrast 85 % / 3.8 -> 88 % / 3.7, the other rig 100 % /
+    1.27 -> 98 % / 1.31, clean 100 % / 1.58 -> 100 % / 1.76; motion blur 100 % / 1.45 -> 1.31
+    (its offset is large in every frame, so ``max((m)_+, x)`` exceeds both). Tips, qualities
+    and flags unchanged (the verdict is the frame's own). The result depends on the frames'
+    order only, never on how many threads tracked them: callers apply it to the outputs in
+    frame order (pipeline/vision.py ``pooled_tip_covariance``)."""
 
     def __init__(self, alpha: float = POOL_ALPHA, own_sigmas: float = POOL_OWN_SIGMAS) -> None:
         if not 0.0 < alpha <= 1.0:

@@ -487,3 +487,88 @@ def test_length_term_against_monte_carlo():
         length_covariance(1e-3, u, C, isotropic=True), (1e-6 - 2 * s_a**2) * np.eye(3)
     )
     assert np.all(length_covariance(0.5 * s_a, u, C) == 0.0)
+
+
+def _pool_trial(rng, frames, tau2, v, sudden=None, pooled=True):
+    """One sequence: each frame's tip error is the covariance's own (C0) plus u alpha_i, with
+    alpha_i ~ N(0, tau2) the nuisance (a persistent variance, not one value), measured in the
+    frame by a ~ alpha_i + N(0, v): the raw estimate ``a^2 / v - 1`` with the unit v u u^T,
+    as pipeline/tip.py gives a view's offset. ``sudden``: (first, last, alpha) frames whose
+    nuisance is that large (a tool entering). Returns the NEES and the added variance along u
+    per frame (units of v)."""
+    from pipeline.uncertainty import Nuisance, NuisancePool, own_terms
+
+    u = np.array([0.0, 0.6, 0.8])
+    sd0 = np.array([2e-6, 3e-6, 1e-6])
+    C0 = np.diag(sd0**2)
+    unit = 1e-12 * v * np.outer(u, u)
+    pool = NuisancePool()
+    alpha = np.sqrt(tau2) * rng.normal(size=frames)
+    if sudden is not None:
+        alpha[sudden[0] : sudden[1] + 1] = sudden[2]
+    a = alpha + np.sqrt(v) * rng.normal(size=frames)
+    e = rng.normal(size=(frames, 3)) * sd0 + 1e-6 * alpha[:, None] * u  # alpha in um
+    out, added = [], []
+    for i in range(frames):
+        t = (Nuisance("offset:top", a[i] ** 2 / v - 1.0, np.sqrt(2.0), unit),)
+        C = C0 + own_terms(t)
+        if pooled:
+            C = pool.covariance(C, t)
+        out.append(nees(e[i], C))
+        added.append(float(u @ (C - C0) @ u) / (1e-12 * v))
+    return np.array(out), np.array(added)
+
+
+def test_nuisance_pool_against_monte_carlo():
+    """pipeline/uncertainty.py NuisancePool over sequences of 40 frames (1000 sequences): the
+    added variance and the NEES, pooled and per frame (``max(x, 0)``). Without a nuisance
+    (tau2 = 0) one frame's positive part adds 2 phi(1) = 0.484 v (closed form), the pooled one
+    0.33 v (measured: 0.19 v from the mean's positive part, the rest from frames whose own
+    estimate passes 3 null sds), NEES 2.9. With a persistent nuisance that one frame cannot
+    tell from noise (tau2 = 2 v; its estimate's sd ~4 v) the pooled covariance covers 95 %
+    (NEES 2.95; per frame 93.5 %, NEES 3.2). A sudden nuisance (frames 20-25, 8 sqrt(v))
+    keeps each frame's own estimate: 96 % of those frames covered."""
+    rng = np.random.default_rng(13)
+    v, F, n = 1.0, 40, 1000
+    own_added, pooled_added, pooled_nees, own_nees = [], [], [], []
+    for _ in range(n // 2):
+        ne, ad = _pool_trial(rng, F, 0.0, v)
+        pooled_nees.append(ne)
+        pooled_added.append(ad)
+        ne, ad = _pool_trial(rng, F, 0.0, v, pooled=False)
+        own_nees.append(ne)
+        own_added.append(ad)
+    own_mean, pooled_mean = float(np.mean(own_added)), float(np.mean(pooled_added))
+    print("null: added", own_mean, pooled_mean, "NEES", np.mean(own_nees), np.mean(pooled_nees))
+    assert own_mean == pytest.approx(2.0 * np.exp(-0.5) / np.sqrt(2.0 * np.pi), abs=0.03)
+    assert pooled_mean < 0.8 * own_mean
+    assert np.mean(own_nees) < np.mean(pooled_nees) < 3.2
+    ne = np.concatenate([_pool_trial(rng, F, 2.0 * v, v)[0] for _ in range(n // 2)])
+    cover = float(np.mean(ne <= CHI2_3_95))
+    print("tau2 = 2v: coverage", cover, "NEES", ne.mean())
+    assert 0.93 <= cover <= 0.97 and 2.7 < ne.mean() < 3.3
+    ne = np.array([_pool_trial(rng, F, 0.0, v, sudden=(20, 25, 8.0))[0] for _ in range(n // 2)])
+    sudden_cover = float(np.mean(ne[:, 20:26] <= CHI2_3_95))
+    print("sudden: coverage", sudden_cover)
+    assert sudden_cover > 0.93
+
+
+def test_nuisance_pool_first_frame_and_own_terms():
+    """The first frame of a pool is its own estimate (the per-frame covariance, unchanged); a
+    nuisance's running mean follows its raw values, negative ones included; a non-finite
+    value is skipped; alpha outside (0, 1] is refused."""
+    from pipeline.uncertainty import Nuisance, NuisancePool, own_terms
+
+    U = np.diag([1.0, 2.0, 3.0])
+    pool = NuisancePool(alpha=0.5, own_sigmas=3.0)
+    t1 = (Nuisance("k", 2.0, 1.0, U), Nuisance("z", -1.0, 1.0, U))
+    C = np.eye(3) + own_terms(t1)
+    assert np.allclose(own_terms(t1), 2.0 * U)
+    assert np.allclose(pool.covariance(C, t1), C)
+    # mean 0.5 * 2 + 0.5 * (-1) = 0.5; the own -1 is not significant
+    assert np.allclose(pool.update((Nuisance("k", -1.0, 1.0, U),)), 0.5 * U)
+    # a significant own estimate (5 > 3 sds) takes over the mean (0.5 * 0.5 + 0.5 * 5)
+    assert np.allclose(pool.update((Nuisance("k", 5.0, 1.0, U),)), 5.0 * U)
+    assert np.allclose(pool.update((Nuisance("k", float("nan"), 1.0, U),)), 0.0)
+    with pytest.raises(ValueError):
+        NuisancePool(alpha=0.0)
