@@ -587,13 +587,15 @@ class NuisancePool:
     frame of a nuisance has only its own estimate.
 
     Measured on ``cathtrack validate imaging`` (40 frames, the default config; coverage /
-    mean NEES, per frame -> pooled): shadow 90 % / 3.7 -> 95 % / 2.9, the snapshot background
-    92 % / 4.5 -> 98 % / 3.4, low contrast 85 % / 3.8 -> 88 % / 3.7, the other rig 100 % /
-    1.27 -> 98 % / 1.31, clean 100 % / 1.58 -> 100 % / 1.76; motion blur 100 % / 1.45 -> 1.31
-    (its offset is large in every frame, so ``max((m)_+, x)`` exceeds both). Tips, qualities
-    and flags unchanged (the verdict is the frame's own). The result depends on the frames'
-    order only, never on how many threads tracked them: callers apply it to the outputs in
-    frame order (pipeline/vision.py ``pooled_tip_covariance``)."""
+    mean NEES, per frame -> pooled, with the length term's de-jittered body length of
+    pipeline/vision.py ``_length_residual``): shadow 90 % / 3.7 -> 95 % / 3.1, the snapshot
+    background 92 % / 4.5 -> 100 % / 2.9, low contrast 85 % / 3.8 -> 88 % / 3.9, the other
+    rig 100 % / 1.27 -> 98 % / 1.9, clean 100 % / 1.58 -> 100 % / 2.2, noise ~4.6 DN and
+    12-bit 100 -> 98 %; motion blur 1.45 -> 1.36 (its offset is large in every frame, so
+    ``max((m)_+, x)`` exceeds both). Tips, qualities and flags unchanged (the verdict is the
+    frame's own). The result depends on the frames' order only, never on how many threads
+    tracked them: callers apply it to the outputs in frame order (pipeline/vision.py
+    ``pooled_tip_covariance``)."""
 
     def __init__(self, alpha: float = POOL_ALPHA, own_sigmas: float = POOL_OWN_SIGMAS) -> None:
         if not 0.0 < alpha <= 1.0:

@@ -713,15 +713,37 @@ def _tip_cov(
 
 def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | None:
     """(the fitted length's error from the known base (m), whether a stretch is missing) for
-    :func:`_tip_cov`, or None without the frame's length check."""
+    :func:`_tip_cov`, or None without the frame's length check.
+
+    The length is that of the fitted centerline with each interior sample replaced by the
+    mean of itself and its two neighbours: a polyline whose samples jitter across it is
+    longer than the curve (by ``sum (d_perp)^2 / (2 ds)``), which on the clean renders of
+    ``cathtrack validate imaging`` made the refined body 7-15 um long (every frame; mean
+    residual +4 um against the tip's along-axis sd of 3 um), so the length term fired on half
+    the clean frames and its pooled mean stayed positive. Smoothed: -0.9 um (sd 3.2), while
+    under a shadow it still follows the tip's along-axis error (correlation 0.96, unsmoothed
+    0.98). The 3-sample mean moves a bend's samples in by ds^2 / (3 R) and so shortens it by
+    L ds^2 / (3 R^2): up to ~7 um with the whole 50 mm bent 120 deg (R ~ 24 mm; ds 0.49 mm,
+    the refined centerline's spacing), a smaller bias than the jitter's and of the other
+    sign, which the sweep's mean (-0.9 um) shows. The quality's length check keeps the plain
+    polyline's length (``length_err_mm``)."""
     length_err_mm = None if judged is None else judged.metrics.get("length_err_mm")
     if length_ref is None or length_err_mm is None or not math.isfinite(length_err_mm):
         return None
     T, tol_m = length_ref
-    C = fit.joints_world if fit.centerline_world is None else fit.centerline_world
+    C = np.asarray(fit.joints_world if fit.centerline_world is None else fit.centerline_world)
     b, t, z = C[0].tolist(), T[:3, 3].tolist(), T[:3, 2].tolist()
     hidden_m = sum((b[i] - t[i]) * z[i] for i in range(3))
-    residual_m = 1e-3 * float(length_err_mm) + hidden_m
+    if len(C) >= 3:
+        S = C.copy()
+        S[1:-1] = (C[:-2] + C[1:-1] + C[2:]) / 3.0
+        # the check's length error less the jitter's share: known length taken out of both
+        plain = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+        smooth = float(np.sum(np.linalg.norm(np.diff(S, axis=0), axis=1)))
+        length_err_m = 1e-3 * float(length_err_mm) - plain + smooth
+    else:
+        length_err_m = 1e-3 * float(length_err_mm)
+    residual_m = length_err_m + hidden_m
     return residual_m, residual_m < -tol_m
 
 

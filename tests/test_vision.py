@@ -166,7 +166,7 @@ def test_tip_covariance_grows_by_a_cap_pulled_along_its_axis():
     from pipeline.simulate.catheter import bigmag_catheter
     from pipeline.simulate.render import Renderer
     from pipeline.uncertainty import CHI2_3_95, length_covariance
-    from pipeline.vision import _tip_cov
+    from pipeline.vision import _length_residual, _tip_cov
 
     rig = Rig.load(ROOT / "calibration" / "rigs" / "bigmag_synthetic.yaml")
     cat = bigmag_catheter()
@@ -196,7 +196,8 @@ def test_tip_covariance_grows_by_a_cap_pulled_along_its_axis():
         e = ref.tip.tip_world - pts[-1]
         C = ref.fit.centerline_world
         base_along = (C[0] - T_world_base[:3, 3]) @ T_world_base[:3, 2]
-        residual = 1e-3 * judged.metrics["length_err_mm"] + base_along
+        # (the body's length with its samples' jitter taken out, pipeline/vision.py)
+        residual = _length_residual(ref.fit, judged, chain._length_ref())[0]
         print(delta, "e_a", e @ u, "residual", residual, "base", base_along)
         # the length from the known base measures the along-axis error, and the fitted base's
         # offset (several um here) is not the tip's
