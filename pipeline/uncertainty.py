@@ -63,6 +63,7 @@ from numba import njit
 from calibration import Camera
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
+_SQRT2 = math.sqrt(2.0)  # sd of chi2_1 - 1: a normalised variance estimate without an effect
 
 
 def chi2_3_quantile(probability: float) -> float:
@@ -471,6 +472,35 @@ def length_covariance(
     return np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
 
 
+def jitter_excess_m(centerline_world: np.ndarray) -> float:
+    """How much longer (m) the polyline (K, 3) is than the same with each interior sample
+    replaced by the mean of itself and its two neighbours (its samples' jitter lengthens a
+    polyline: pipeline/vision.py ``_length_residual``); 0 for fewer than 3 samples."""
+    C = np.ascontiguousarray(centerline_world, dtype=np.float64)
+    return float(_jitter_excess_nb(C)) if C.shape[0] >= 3 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _jitter_excess_nb(C):
+    """Compiled (why: the two lengths' NumPy passes were ~70 us a frame)."""
+    n = C.shape[0]
+    plain, smooth = 0.0, 0.0
+    px, py, pz = C[0, 0], C[0, 1], C[0, 2]  # the previous smoothed sample (the first: kept)
+    for i in range(1, n):
+        dx, dy, dz = C[i, 0] - C[i - 1, 0], C[i, 1] - C[i - 1, 1], C[i, 2] - C[i - 1, 2]
+        plain += np.sqrt(dx * dx + dy * dy + dz * dz)
+        if i < n - 1:
+            qx = (C[i - 1, 0] + C[i, 0] + C[i + 1, 0]) / 3.0
+            qy = (C[i - 1, 1] + C[i, 1] + C[i + 1, 1]) / 3.0
+            qz = (C[i - 1, 2] + C[i, 2] + C[i + 1, 2]) / 3.0
+        else:
+            qx, qy, qz = C[i, 0], C[i, 1], C[i, 2]
+        dx, dy, dz = qx - px, qy - py, qz - pz
+        smooth += np.sqrt(dx * dx + dy * dy + dz * dz)
+        px, py, pz = qx, qy, qz
+    return plain - smooth
+
+
 def length_nuisance(
     length_residual_m: float,
     axis_world: np.ndarray,
@@ -482,15 +512,20 @@ def length_nuisance(
     value ``l^2 / V - 1`` (``V = 2 s_a^2``, the variance ``l`` has without a missed error:
     chi2_1 - 1, null sd sqrt 2) and the unit ``V u u^T`` (``V I`` where ``isotropic``), so
     that ``max(value, 0) unit_m2`` is :func:`length_covariance`."""
-    u = np.asarray(axis_world, dtype=np.float64).reshape(3)
-    C = np.asarray(cov_world_m2, dtype=np.float64)
-    uu = float(u @ u)
-    V = 2.0 * float(u @ C @ u) / uu
+    # on Python floats, as length_covariance
+    u = np.asarray(axis_world, dtype=np.float64).tolist()
+    C = np.asarray(cov_world_m2, dtype=np.float64).tolist()
+    uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    V = 2.0 * sum(u[i] * C[i][j] * u[j] for i in range(3) for j in range(3)) / uu
     if not V > 0.0:
-        return Nuisance("length", float("nan"), math.sqrt(2.0), np.zeros((3, 3)))
+        return Nuisance("length", float("nan"), _SQRT2, np.zeros((3, 3)))
     x = float(length_residual_m) ** 2 / V - 1.0
-    unit = V * np.eye(3) if isotropic else (V / uu) * np.outer(u, u)
-    return Nuisance("length", x, math.sqrt(2.0), unit)
+    if isotropic:
+        return Nuisance("length", x, _SQRT2, V * np.eye(3))
+    k = V / uu
+    return Nuisance(
+        "length", x, _SQRT2, np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
+    )
 
 
 def calibration_covariance(camera: Camera) -> np.ndarray | None:
@@ -604,27 +639,47 @@ class NuisancePool:
         self.own_sigmas = float(own_sigmas)
         self._mean: dict[str, float] = {}
 
-    def update(self, terms: Sequence[Nuisance]) -> np.ndarray:
-        """The pooled terms' covariance (3, 3) m^2 for this frame, the pool updated with it."""
-        out = np.zeros((3, 3))
+    def _weights(self, terms: Sequence[Nuisance]) -> list[float]:
+        """Each term's pooled value (>= 0), the pool updated with the frame."""
+        a, out = self.alpha, []
         for t in terms:
             x = float(t.value)
             if not math.isfinite(x):
+                out.append(0.0)
                 continue
             m = self._mean.get(t.key)
-            m = x if m is None else (1.0 - self.alpha) * m + self.alpha * x
+            m = x if m is None else (1.0 - a) * m + a * x
             self._mean[t.key] = m
-            v = max(m, 0.0)
-            if x > self.own_sigmas * t.null_sd:
-                v = max(v, x)
-            if v > 0.0:
-                out = out + v * t.unit_m2
+            v = m if m > 0.0 else 0.0
+            if x > self.own_sigmas * t.null_sd and x > v:
+                v = x
+            out.append(v)
         return out
 
+    def update(self, terms: Sequence[Nuisance]) -> np.ndarray:
+        """The pooled terms' covariance (3, 3) m^2 for this frame, the pool updated with it."""
+        return _weighted_sum(np.zeros((3, 3)), self._weights(terms), terms)
+
     def covariance(self, cov_m2: np.ndarray, terms: Sequence[Nuisance]) -> np.ndarray:
-        """The frame's covariance (3, 3) with its own terms replaced by the pooled ones."""
-        C = np.asarray(cov_m2, dtype=np.float64) - own_terms(terms) + self.update(terms)
-        return 0.5 * (C + C.T)
+        """The frame's covariance (3, 3) with its own terms replaced by the pooled ones (one
+        weighted sum: the pooled value less the frame's own positive part, per term)."""
+        pooled = self._weights(terms)
+        w = [p - (t.value if t.value > 0.0 else 0.0) for p, t in zip(pooled, terms, strict=True)]
+        return _weighted_sum(np.asarray(cov_m2, dtype=np.float64), w, terms)
+
+
+def _weighted_sum(base: np.ndarray, weights: Sequence[float], terms: Sequence[Nuisance]):
+    """``base + sum w_k unit_k`` (3, 3), symmetrised; on Python floats (why: a handful of 3 x
+    3 NumPy operations a term were ~50 us a frame)."""
+    C = base.tolist()
+    for w, t in zip(weights, terms, strict=True):
+        if w != 0.0:
+            U = t.unit_m2.tolist()
+            for i in range(3):
+                Ci, Ui = C[i], U[i]
+                for j in range(3):
+                    Ci[j] += w * Ui[j]
+    return np.array([[0.5 * (C[i][j] + C[j][i]) for j in range(3)] for i in range(3)])
 
 
 __all__ = [
@@ -638,6 +693,7 @@ __all__ = [
     "correlation_length",
     "correlation_time",
     "coverage",
+    "jitter_excess_m",
     "length_covariance",
     "length_nuisance",
     "local_scatter",

@@ -36,7 +36,12 @@ from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
-from pipeline.uncertainty import NuisancePool, length_covariance, length_nuisance
+from pipeline.uncertainty import (
+    NuisancePool,
+    jitter_excess_m,
+    length_covariance,
+    length_nuisance,
+)
 
 
 class StageTimer:
@@ -635,7 +640,7 @@ def _output(
     """The frame's output; with ``quality_cfg``, its quality checked against the tip's own
     uncertainty as well (pipeline/quality.py ``with_uncertainty``)."""
     tip = None if ref is None else ref.tip
-    cov = _tip_cov(tip, fit, judged, length_ref)
+    cov, nuisance = _tip_cov_terms(tip, fit, judged, length_ref)
     cal = None if tip is None else tip.cov_calibration_world_m2
     if cov is not None and quality_cfg is not None:
         # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
@@ -675,7 +680,7 @@ def _output(
         quality=judged.quality,
         quality_reason=judged.reason,
         tip_cov_world_m2=cov,
-        tip_nuisance=() if cov is None else _tip_nuisance(tip, fit, judged, length_ref),
+        tip_nuisance=nuisance,
     )
 
 
@@ -700,15 +705,26 @@ def _tip_cov(
     may be off by as much in a direction nothing measures: the same variance on every axis
     (a body too long holds something that is not the catheter, e.g. a sheath's image; its
     tip is the magnet's outline's). ~10 us a frame."""
+    return _tip_cov_terms(tip, fit, judged, length_ref)[0]
+
+
+def _tip_cov_terms(tip, fit: LinkFit, judged=None, length_ref=None) -> tuple:
+    """(:func:`_tip_cov`, the raw estimates behind its positive-part terms): the outline's
+    misfit and offsets from pipeline/tip.py and the length term here, for a sequence's
+    :class:`pipeline.uncertainty.NuisancePool` (:func:`pooled_tip_covariance`); (None, ())
+    without a covariance."""
     cov = None if tip is None else getattr(tip, "cov_world_m2", None)
     if cov is None or not np.allclose(fit.tip_world, tip.tip_world, rtol=0, atol=1e-9):
-        return None
+        return None, ()
     cov = np.asarray(cov, dtype=np.float64)
+    terms = tuple(getattr(tip, "nuisance", ()) or ())
     length = _length_residual(fit, judged, length_ref)
     if length is None:
-        return cov
-    residual_m, isotropic = length
-    return cov + length_covariance(residual_m, tip.direction_world, cov, isotropic=isotropic)
+        return cov, terms
+    residual_m, iso = length
+    u = tip.direction_world
+    terms += (length_nuisance(residual_m, u, cov, isotropic=iso),)
+    return cov + length_covariance(residual_m, u, cov, isotropic=iso), terms
 
 
 def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | None:
@@ -734,29 +750,9 @@ def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | N
     C = np.asarray(fit.joints_world if fit.centerline_world is None else fit.centerline_world)
     b, t, z = C[0].tolist(), T[:3, 3].tolist(), T[:3, 2].tolist()
     hidden_m = sum((b[i] - t[i]) * z[i] for i in range(3))
-    if len(C) >= 3:
-        S = C.copy()
-        S[1:-1] = (C[:-2] + C[1:-1] + C[2:]) / 3.0
-        # the check's length error less the jitter's share: known length taken out of both
-        plain = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
-        smooth = float(np.sum(np.linalg.norm(np.diff(S, axis=0), axis=1)))
-        length_err_m = 1e-3 * float(length_err_mm) - plain + smooth
-    else:
-        length_err_m = 1e-3 * float(length_err_mm)
-    residual_m = length_err_m + hidden_m
+    # the check's length error less the jitter's share
+    residual_m = 1e-3 * float(length_err_mm) - jitter_excess_m(C) + hidden_m
     return residual_m, residual_m < -tol_m
-
-
-def _tip_nuisance(tip, fit: LinkFit, judged, length_ref) -> tuple:
-    """The raw estimates behind the positive-part terms of :func:`_tip_cov` (the outline's
-    misfit and offsets from pipeline/tip.py, the length term here), for a sequence's
-    :class:`pipeline.uncertainty.NuisancePool` (:func:`pooled_tip_covariance`)."""
-    terms = tuple(getattr(tip, "nuisance", ()) or ())
-    length = _length_residual(fit, judged, length_ref)
-    if length is not None:
-        cov = np.asarray(tip.cov_world_m2, dtype=np.float64)
-        terms += (length_nuisance(length[0], tip.direction_world, cov, isotropic=length[1]),)
-    return terms
 
 
 def pooled_tip_covariance(pool: NuisancePool, out: VisionOutput) -> VisionOutput:

@@ -572,3 +572,35 @@ def test_nuisance_pool_first_frame_and_own_terms():
     assert np.allclose(pool.update((Nuisance("k", float("nan"), 1.0, U),)), 0.0)
     with pytest.raises(ValueError):
         NuisancePool(alpha=0.0)
+
+
+def test_jitter_excess_of_a_jittered_line_and_of_an_arc():
+    """pipeline/uncertainty.py jitter_excess_m (the length term's body length,
+    pipeline/vision.py _length_residual): a straight 50 mm line sampled every 0.5 mm with 5 um
+    of jitter across it is longer than 50 mm by ~sum (d_perp)^2 / (2 ds) (here 10 um), and
+    the 3-sample mean takes most of that out (measured 8.8 of 9.9 um: the mean keeps some
+    jitter); an exact arc of radius R is shortened by the mean by L ds^2 /
+    (3 R^2) (closed form), the bias it trades for the jitter's."""
+    from pipeline.uncertainty import jitter_excess_m
+
+    rng = np.random.default_rng(3)
+    s = np.arange(0.0, 0.05 + 1e-12, 5e-4)
+    line = np.column_stack([s, np.zeros_like(s), np.zeros_like(s)])
+    excess, removed = [], []
+    for _ in range(200):
+        P = line.copy()
+        P[1:-1, 1:] += 5e-6 * rng.normal(size=(len(s) - 2, 2))
+        plain = np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+        excess.append(plain - 0.05)
+        removed.append(jitter_excess_m(P))
+    excess, removed = np.mean(excess), np.mean(removed)
+    print("line: plain excess", excess, "removed", removed)
+    # per segment E|d_perp|^2 = 2 axes x 2 sigma^2 (two samples' jitter), over 2 ds
+    assert excess == pytest.approx((len(s) - 1) * 4 * (5e-6) ** 2 / (2 * 5e-4), rel=0.15)
+    assert 0.6 * excess < removed < excess
+    R, ds = 0.024, 5e-4
+    a = np.arange(0.0, 0.05 + 1e-12, ds) / R
+    arc = R * np.column_stack([np.sin(a), 1.0 - np.cos(a), np.zeros_like(a)])
+    L = np.sum(np.linalg.norm(np.diff(arc, axis=0), axis=1))
+    assert jitter_excess_m(arc) == pytest.approx(L * ds**2 / (3 * R**2), rel=0.1)
+    assert jitter_excess_m(arc[:2]) == 0.0
