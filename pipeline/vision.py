@@ -704,7 +704,9 @@ def _tip_cov(
     tolerance a stretch of it is missing (hidden by an occluder or a coil's edge) and the tip
     may be off by as much in a direction nothing measures: the same variance on every axis
     (a body too long holds something that is not the catheter, e.g. a sheath's image; its
-    tip is the magnet's outline's). ~10 us a frame."""
+    tip is the magnet's outline's). ~0.1 ms a frame with the raw terms of
+    :func:`_tip_cov_terms` (measured on a loaded 2-core machine, where it was 0.09 ms before
+    them)."""
     return _tip_cov_terms(tip, fit, judged, length_ref)[0]
 
 
