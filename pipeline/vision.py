@@ -38,7 +38,12 @@ from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, refine_tip
 from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
-from pipeline.uncertainty import length_covariance
+from pipeline.uncertainty import (
+    NuisancePool,
+    jitter_excess_m,
+    length_covariance,
+    length_nuisance,
+)
 
 
 class StageTimer:
@@ -689,7 +694,7 @@ def _output(
     """The frame's output; with ``quality_cfg``, its quality checked against the tip's own
     uncertainty as well (pipeline/quality.py ``with_uncertainty``)."""
     tip = None if ref is None else ref.tip
-    cov = _tip_cov(tip, fit, judged, length_ref)
+    cov, nuisance = _tip_cov_terms(tip, fit, judged, length_ref)
     cal = None if tip is None else tip.cov_calibration_world_m2
     if cov is not None and quality_cfg is not None:
         # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
@@ -729,6 +734,7 @@ def _output(
         quality=judged.quality,
         quality_reason=judged.reason,
         tip_cov_world_m2=cov,
+        tip_nuisance=nuisance,
     )
 
 
@@ -752,22 +758,70 @@ def _tip_cov(
     tolerance a stretch of it is missing (hidden by an occluder or a coil's edge) and the tip
     may be off by as much in a direction nothing measures: the same variance on every axis
     (a body too long holds something that is not the catheter, e.g. a sheath's image; its
-    tip is the magnet's outline's). ~10 us a frame."""
+    tip is the magnet's outline's). ~0.1 ms a frame with the raw terms of
+    :func:`_tip_cov_terms` (measured on a loaded 2-core machine, where it was 0.09 ms before
+    them)."""
+    return _tip_cov_terms(tip, fit, judged, length_ref)[0]
+
+
+def _tip_cov_terms(tip, fit: LinkFit, judged=None, length_ref=None) -> tuple:
+    """(:func:`_tip_cov`, the raw estimates behind its positive-part terms): the outline's
+    misfit and offsets from pipeline/tip.py and the length term here, for a sequence's
+    :class:`pipeline.uncertainty.NuisancePool` (:func:`pooled_tip_covariance`); (None, ())
+    without a covariance."""
     cov = None if tip is None else getattr(tip, "cov_world_m2", None)
     if cov is None or not np.allclose(fit.tip_world, tip.tip_world, rtol=0, atol=1e-9):
-        return None
+        return None, ()
     cov = np.asarray(cov, dtype=np.float64)
+    terms = tuple(getattr(tip, "nuisance", ()) or ())
+    length = _length_residual(fit, judged, length_ref)
+    if length is None:
+        return cov, terms
+    residual_m, iso = length
+    u = tip.direction_world
+    terms += (length_nuisance(residual_m, u, cov, isotropic=iso),)
+    return cov + length_covariance(residual_m, u, cov, isotropic=iso), terms
+
+
+def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | None:
+    """(the fitted length's error from the known base (m), whether a stretch is missing) for
+    :func:`_tip_cov`, or None without the frame's length check.
+
+    The length is that of the fitted centerline with each interior sample replaced by the
+    mean of itself and its two neighbours: a polyline whose samples jitter across it is
+    longer than the curve (by ``sum (d_perp)^2 / (2 ds)``), which on the clean renders of
+    ``cathtrack validate imaging`` made the refined body 7-15 um long (every frame; mean
+    residual +4 um against the tip's along-axis sd of 3 um), so the length term fired on half
+    the clean frames and its pooled mean stayed positive. Smoothed: -0.9 um (sd 3.2), while
+    under a shadow it still follows the tip's along-axis error (correlation 0.96, unsmoothed
+    0.98). The 3-sample mean moves a bend's samples in by ds^2 / (3 R) and so shortens it by
+    L ds^2 / (3 R^2): up to ~7 um with the whole 50 mm bent 120 deg (R ~ 24 mm; ds 0.49 mm,
+    the refined centerline's spacing), a smaller bias than the jitter's and of the other
+    sign, which the sweep's mean (-0.9 um) shows. The quality's length check keeps the plain
+    polyline's length (``length_err_mm``)."""
     length_err_mm = None if judged is None else judged.metrics.get("length_err_mm")
     if length_ref is None or length_err_mm is None or not math.isfinite(length_err_mm):
-        return cov
+        return None
     T, tol_m = length_ref
-    C = fit.joints_world if fit.centerline_world is None else fit.centerline_world
+    C = np.asarray(fit.joints_world if fit.centerline_world is None else fit.centerline_world)
     b, t, z = C[0].tolist(), T[:3, 3].tolist(), T[:3, 2].tolist()
     hidden_m = sum((b[i] - t[i]) * z[i] for i in range(3))
-    residual_m = 1e-3 * float(length_err_mm) + hidden_m
-    return cov + length_covariance(
-        residual_m, tip.direction_world, cov, isotropic=residual_m < -tol_m
-    )
+    # the check's length error less the jitter's share
+    residual_m = 1e-3 * float(length_err_mm) - jitter_excess_m(C) + hidden_m
+    return residual_m, residual_m < -tol_m
+
+
+def pooled_tip_covariance(pool: NuisancePool, out: VisionOutput) -> VisionOutput:
+    """``out`` with its tip covariance's positive-part terms pooled over the sequence's
+    frames so far (pipeline/uncertainty.py :class:`NuisancePool`). Call it on every frame's
+    output in frame order (``cathtrack run``, ``batch``, ``live`` and the validation
+    protocols do), one pool per recording: the result depends on the frames' order, never
+    on how many threads tracked them. The frame's quality stays the one judged on its own
+    covariance (``[quality] tip_reach_m``: a frame's doubt is its own); the pooled one is
+    what the frame reports and the observers use."""
+    if out.status != "ok" or out.tip_cov_world_m2 is None or not out.tip_nuisance:
+        return out
+    return replace(out, tip_cov_world_m2=pool.covariance(out.tip_cov_world_m2, out.tip_nuisance))
 
 
 def _tip_from_images(masks, cameras, cat, fit, tip_error: str):
@@ -811,4 +865,5 @@ __all__ = [
     "VisionTrace",
     "dropped_output",
     "gradient_force",
+    "pooled_tip_covariance",
 ]
