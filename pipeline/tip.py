@@ -733,6 +733,21 @@ def _triangulated_tip(lin, last, names, cameras, t: np.ndarray) -> np.ndarray:
 # pose on the wrong outline by more (1.8-2.4x); a clean mask's noise is 0.2-0.28 px, so its
 # gate stays max_rms_px (0.6 px)
 _GATE_PER_NOISE = 1.5
+
+
+def outline_misfit_ratio(tip: TipRefinement, max_rms_px: float = 0.6) -> float:
+    """The worst camera's whole outline residual (``rms_px``: after any fitted view shift) over
+    the gate that :func:`refine_tip` applies to the shape's part of it (``max_rms_px``, or
+    1.5x the outline's noise in the frame). Above 1 the pose passed the gate only because a
+    view's shift and turn took up its misfit: a local minimum as likely as a calibration
+    error (other rig, frame 7 of ``validate imaging``: 1.27 px at 0.25 px noise, tip 0.37 mm
+    off), which a second start decides."""
+    return max(
+        tip.rms_px[n] / max(max_rms_px, _GATE_PER_NOISE * tip.noise_px.get(n, 0.0))
+        for n in tip.rms_px
+    )
+
+
 # outline points over which the noise is told from the misfit: ~12 px of outline, longer than
 # a noisy edge's wobble (a few px) and shorter than the magnet's sides and cap (~80-130 px)
 _NOISE_WINDOW = 25

@@ -35,7 +35,7 @@ from pipeline.quality import Assessment, assess, mask_box, tip_reach_m, with_unc
 from pipeline.segmentation import BackgroundModel, segment, segment_one, tube_prior
 from pipeline.segmentation.core import SIGMA_FLOOR_DN
 from pipeline.segmentation.stats import grey_u8, mono
-from pipeline.tip import TipRefinement, refine_tip
+from pipeline.tip import TipRefinement, outline_misfit_ratio, refine_tip
 from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
 from pipeline.uncertainty import (
@@ -269,6 +269,9 @@ class VisionChain:
                     tip = refine_tip(fit, masks, cameras, cat)
             except ValueError as e:
                 tip_error = f"tip not refined: {e}"
+            if tip is not None and fc.refine_centerline and fit.centerline_world is not None:
+                with timer("tip"):
+                    tip, cl = _second_start(tip, fit, masks, cameras, cat)
             if tip is None and not (fc.refine_centerline and fit.centerline_world is not None):
                 tip, tip_error = _tip_from_images(masks, cameras, cat, fit, tip_error)
         refined = fit
@@ -835,6 +838,26 @@ def _tip_from_images(masks, cameras, cat, fit, tip_error: str):
         )
     except ValueError as e:
         return None, f"{tip_error}; nor from the images: {e}"
+    return tip, None
+
+
+def _second_start(tip: TipRefinement, fit: LinkFit, masks, cameras, cat):
+    """The magnet's pose as refined from the carved fit or, when that pose passed its gate
+    only by a view shift taking up its misfit (:func:`~pipeline.tip.outline_misfit_ratio`
+    above 1), the better of it and a second start off the refined body's end (judged by the
+    same ratio): (tip, the body's refinement behind the second start or None). A wrong
+    outline's pose and a calibration error leave the same shifted views; two starts that
+    agree on the lower misfit tell them apart. Costs a body and a magnet refinement on those
+    frames only."""
+    if outline_misfit_ratio(tip) <= 1.0:
+        return tip, None
+    try:
+        cl = refine_centerline(fit.centerline_world, masks, cameras, cat)
+        alt = _tip_off_the_body(masks, cameras, cat, cl)
+    except ValueError:
+        return tip, None
+    if outline_misfit_ratio(alt) < outline_misfit_ratio(tip):
+        return alt, cl
     return tip, None
 
 

@@ -291,3 +291,37 @@ def test_tracked_frames_masks_in_lent_buffers_equal_new_ones(helix):
                 np.testing.assert_array_equal(ta.silhouettes.masks[cam], tb.silhouettes.masks[cam])
     assert warm >= len(rec) - 2
     assert len(seen_buffers) == 2 * len(lent.cameras)  # two buffers a camera, in turn
+
+
+@pytest.fixture(scope="module")
+def other_rig(tmp_path_factory):
+    """`validate imaging`'s other-rig condition (1280x1024, fx 3000 px, oblique views), the
+    40-frame sweep rendered as the protocol renders it."""
+    from pipeline.simulate.imaging_render import imaging_sequence
+    from pipeline.validate.imaging import render_condition
+
+    return open_recording(render_condition(tmp_path_factory.mktemp("or"), "other-rig",
+                                           imaging_sequence(40), 0))  # fmt: skip
+
+
+def test_a_pose_passed_by_a_view_shift_gets_a_second_start(other_rig):
+    """Frame 7 of the other rig: the magnet refined from the carved fit (0.9 mm off) lands on
+    a wrong outline whose misfit the view-shift refit takes up (1.3 px against 0.25 px of
+    outline noise); before the second start the frame was `ok` 0.37 mm off."""
+    from pipeline.tip import outline_misfit_ratio, refine_tip
+
+    chain = VisionChain.from_recording(other_rig, Config())
+    fr = other_rig.frame(7)
+    _, tr = chain.trace(fr)
+    truth = fr.truth.centerline_world[-1]
+    first = refine_tip(tr.fit, tr.silhouettes.masks, other_rig.rig.cameras, other_rig.catheter)
+    assert outline_misfit_ratio(first) > 1.5
+    assert np.linalg.norm(first.tip_world - truth) > 0.2e-3
+    # the chain keeps the second start's pose, which fits its outline within the noise
+    assert outline_misfit_ratio(tr.refinement.tip) <= 1.0
+    assert np.linalg.norm(tr.refinement.fit.joints_world[-1] - truth) < 0.02e-3
+    # and a frame whose first pose fits is left as it was: one refinement, no second start
+    _, tr0 = chain.trace(other_rig.frame(6))
+    again = refine_tip(tr0.fit, tr0.silhouettes.masks, other_rig.rig.cameras, other_rig.catheter)
+    assert outline_misfit_ratio(again) <= 1.0
+    np.testing.assert_array_equal(again.tip_world, tr0.refinement.tip.tip_world)
