@@ -116,7 +116,14 @@ def modelled_latency_ms(cpu_ms, rate_hz: float, queue_size: int = 2) -> tuple[fl
 
 
 def session_at(
-    recording: Path, rate_hz: float, seconds: float, chain, setup, record: bool, view=False
+    recording: Path,
+    rate_hz: float,
+    seconds: float,
+    chain,
+    setup,
+    record: bool,
+    view=False,
+    compression: str = "lz4",
 ):
     n = max(1, round(rate_hz * seconds))
     # bounce: forwards, then backwards, ... one continuous motion (a jump back to the first
@@ -124,7 +131,12 @@ def session_at(
     src = ReplaySource(
         recording, rate_hz=rate_hz, loop=10_000, max_frames=n, preload=True, bounce=True
     )
-    live = LiveConfig(tip_endpoint="tcp://127.0.0.1:0", ws_port=0 if view else None, record=record)
+    live = LiveConfig(
+        tip_endpoint="tcp://127.0.0.1:0",
+        ws_port=0 if view else None,
+        record=record,
+        record_compression=compression,
+    )
     with tempfile.TemporaryDirectory(prefix="cathtrack-bench-live-") as tmp:
         s = run_session(src, setup, Config(), live, tmp, chain=chain, echo=lambda _m: None)
     src.close()
@@ -164,6 +176,11 @@ def main() -> None:
         "--no-full-io",
         action="store_true",
         help="skip the 60 fps session with the recording and the Foxglove view on",
+    )
+    ap.add_argument(
+        "--record-compression",
+        default="lz4",
+        help="the recording's chunk compression in the recording + view session (lz4, zstd, none)",
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args()
@@ -244,10 +261,12 @@ def main() -> None:
         _cpu_keys(res, s, f"{rate}fps")
     if not args.no_full_io:
         # as `cathtrack live` runs by default: session.mcap (lz4) and the Foxglove view on
-        s = session_at(args.recording, 60, args.seconds, chain, setup, True, view=True)
+        s = session_at(
+            args.recording, 60, args.seconds, chain, setup, True, True, args.record_compression
+        )
         lat = s["latency_ms"]
         print(
-            f"60 fps, recording + view: {s['pairs_acquired']} pairs, {s['dropped_behind']} "
+            f"60 fps, recording ({args.record_compression}) + view: {s['pairs_acquired']} pairs, {s['dropped_behind']} "
             f"dropped behind ({100 * s['dropped_behind_fraction']:.1f} %), latency p50 "
             f"{lat['p50']:.1f} / p99 {lat['p99']:.1f} ms, {s['recorded']} recorded, "
             f"{s['record_dropped']} not recorded"
