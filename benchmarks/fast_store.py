@@ -1,7 +1,8 @@
 """``cathtrack run`` end to end on the PNG folder and on the fast store (issue 14's 2x target).
 
 Run: ``.venv/bin/python benchmarks/fast_store.py [--source DIR] [--frames N] [--reps R]
-[--threads N] [--one-thread] [--json]``
+[--threads N] [--one-thread] [--config C.toml] [--json]`` (``--config``: both runs with that
+config, e.g. ``[tracking] warm_start = true``)
 
 The source is a PNG recording folder (default: the 1640-frame ``helix`` of
 ``runs/validate_prbm/helix``; ``cathtrack simulate helix --format png --out DIR`` makes one).
@@ -127,8 +128,14 @@ def _summary_row(out: Path, wall: float, cpu: float) -> dict:
             "vision_mean_ms": vision_ms}  # fmt: skip
 
 
-def timed_run(recording: Path, out: Path, cli: bool, threads: int | None = None) -> dict:
-    """One ``cathtrack run`` (default config, run.mcap written): wall s, CPU s (user + system,
+def timed_run(
+    recording: Path,
+    out: Path,
+    cli: bool,
+    threads: int | None = None,
+    config_path: Path | None = None,
+) -> dict:
+    """One ``cathtrack run`` (the default config or ``config_path``, run.mcap written): wall s, CPU s (user + system,
     every thread), the vision stages' mean ms from its summary.json.
 
     In this process (``pipeline.run.run_recording``, what the command calls) unless ``cli``:
@@ -142,7 +149,8 @@ def timed_run(recording: Path, out: Path, cli: bool, threads: int | None = None)
         from pipeline.run import run_recording
 
         r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-        run_recording(recording, out, Config(), progress=False, threads=threads)
+        config = Config() if config_path is None else Config.load(config_path)
+        run_recording(recording, out, config, progress=False, threads=threads)
         wall = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
@@ -155,6 +163,7 @@ def timed_run(recording: Path, out: Path, cli: bool, threads: int | None = None)
         str(out),
         "-q",
         *([] if threads is None else ["--threads", str(threads)]),
+        *([] if config_path is None else ["--config", str(config_path)]),
     ]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -176,6 +185,7 @@ def bench(
     fast: Path | None = None,
     threads: int | None = None,
     one_thread: bool = False,
+    config_path: Path | None = None,
 ) -> dict:
     from pipeline.config import Config
     from pipeline.run import vision_threads
@@ -191,7 +201,9 @@ def bench(
     load = [os.getloadavg()]
     for _ in range(reps):
         for kind, (fmt, n_threads) in kinds.items():  # alternated: a load change hits all
-            runs[kind].append(timed_run(folders[fmt], work / f"run_{kind}", cli, n_threads))
+            runs[kind].append(
+                timed_run(folders[fmt], work / f"run_{kind}", cli, n_threads, config_path)
+            )
             load.append(os.getloadavg())
     csvs = {k: (work / f"run_{k}" / "results.csv").read_bytes() for k in kinds}
     same = csvs["png"] == csvs["fast"]
@@ -207,7 +219,10 @@ def bench(
         "frames": n,
         "reps": reps,
         "in_process": not cli,
-        "threads": vision_threads(Config(), threads),
+        "config": None if config_path is None else str(config_path),
+        "threads": vision_threads(
+            Config() if config_path is None else Config.load(config_path), threads
+        ),
         "load_average": list(os.getloadavg()),
         "load_average_1min_median": float(np.median([x[0] for x in load])),
         "decode_ms_pair_png": dec["png"][0],
@@ -255,6 +270,7 @@ def main(argv=None) -> None:
     ap.add_argument("--cli", action="store_true", help="runs as child processes (start-up in)")
     ap.add_argument("--threads", type=int, default=None, help="vision threads (default: cores)")
     ap.add_argument("--one-thread", action="store_true", help="also the fast store on 1 thread")
+    ap.add_argument("--config", type=Path, default=None, help="config TOML of both runs")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = ap.parse_args(argv)
     if not (args.source / "recording.yaml").is_file():
@@ -263,7 +279,7 @@ def main(argv=None) -> None:
             f"--format png --out {args.source})"
         )
     r = bench(args.source, args.work, args.frames, args.reps, args.cli, args.fast, args.threads,
-              args.one_thread)  # fmt: skip
+              args.one_thread, args.config)  # fmt: skip
     print(f"{r['frames']} frames of {args.source.name}, {r['reps']} run(s) per format, "
           f"{r['threads']} vision thread(s), load average {r['load_average'][0]:.1f} (median "
           f"over the runs {r['load_average_1min_median']:.1f})")  # fmt: skip
