@@ -76,6 +76,7 @@ from pipeline.tip_kernels import cracks_words_nb, similarity_part_nb, tip_gauss_
 from pipeline.tip_views import refit_with_view_shifts, shift_prior_px2
 from pipeline.types import Catheter, LinkFit
 from pipeline.uncertainty import (
+    CHI2_1_NULL_SD,
     MISFIT_NULL_SD_PX2,
     Nuisance,
     calibration_covariance,
@@ -85,8 +86,6 @@ from pipeline.uncertainty import (
     offset_covariance,
     pixel_calibration_jacobian,
 )
-
-_SQRT2 = float(np.sqrt(2.0))  # sd of chi2_1 - 1: a normalised offset estimate without offset
 
 _FIT_DILATION = False
 _COMPILED_LOOP = True  # the Gauss-Newton loop by pipeline/tip_kernels.py (tests compare)
@@ -353,7 +352,7 @@ def refine_tip(
         triangulate_disagreement=triangulate_disagreement, fit_view_shifts=fit_view_shifts,
         fit_dilation=fit_dilation, occluders_world=occluders_world,
     )  # fmt: skip
-    first = _refine_tip_once(fit, masks, cameras, catheter, kw)
+    first = _refine_tip_once(fit, masks, cameras, catheter, **kw)
     if not first.shift_m > roi_margin_m:
         return first
     from pipeline.fitting import linkfit_from_joints
@@ -362,7 +361,7 @@ def refine_tip(
     t, u = first.tip_world, first.direction_world
     try:
         again = _refine_tip_once(
-            linkfit_from_joints(np.stack([t - L * u, t])), masks, cameras, catheter, kw
+            linkfit_from_joints(np.stack([t - L * u, t])), masks, cameras, catheter, **kw
         )
     except ValueError:
         return first
@@ -379,17 +378,22 @@ def _refine_tip_once(
     masks: Mapping[str, np.ndarray],
     cameras: Mapping[str, Camera],
     catheter: Catheter,
-    kw: Mapping,
+    *,
+    iterations: int,
+    gate_px: tuple[float, ...],
+    roi_margin_m: float,
+    min_points: int,
+    gate_settle_m: float,
+    max_rms_px: float,
+    max_disagreement_px: float,
+    reweight: bool,
+    triangulate_disagreement: bool,
+    fit_view_shifts: bool,
+    fit_dilation: bool,
+    occluders_world: np.ndarray | None,
 ) -> TipRefinement:
-    """One refinement from ``fit`` with :func:`refine_tip`'s keywords ``kw`` (all of them)."""
-    iterations, gate_px, roi_margin_m = kw["iterations"], kw["gate_px"], kw["roi_margin_m"]
-    min_points, gate_settle_m, max_rms_px = kw["min_points"], kw["gate_settle_m"], kw["max_rms_px"]
-    max_disagreement_px, reweight = kw["max_disagreement_px"], kw["reweight"]
-    triangulate_disagreement, fit_view_shifts = (
-        kw["triangulate_disagreement"],
-        kw["fit_view_shifts"],
-    )
-    fit_dilation, occluders_world = kw["fit_dilation"], kw["occluders_world"]
+    """One refinement from ``fit`` with :func:`refine_tip`'s keywords (all of them: their
+    defaults are stated there only)."""
     r = float(catheter.magnet_radius_m)
     length = float(catheter.magnet_length_m)
     if not (r > 0 and length > 0):
@@ -850,7 +854,7 @@ def _covariance(
                 x = float(a2[c] / v[c] - 1.0)  # chi2_1 - 1 without an offset
                 if x > 0.0:
                     cov += x * unit
-                nuisance.append(Nuisance(f"offset:{n}", x, _SQRT2, unit[:3, :3].copy()))
+                nuisance.append(Nuisance(f"offset:{n}", x, CHI2_1_NULL_SD, unit[:3, :3].copy()))
     cal = None
     for n in names:
         Sigma = calibration_covariance(cameras[n])

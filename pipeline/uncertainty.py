@@ -63,7 +63,8 @@ from numba import njit
 from calibration import Camera
 
 CHI2_3_95 = 7.814727903251178  # 95 % quantile of chi-square with 3 degrees of freedom
-_SQRT2 = math.sqrt(2.0)  # sd of chi2_1 - 1: a normalised variance estimate without an effect
+# the sd of chi2_1 - 1: a normalised variance estimate (a^2 / v - 1) where there is no effect
+CHI2_1_NULL_SD = math.sqrt(2.0)
 
 
 def chi2_3_quantile(probability: float) -> float:
@@ -322,8 +323,8 @@ def _misfit_variance_raw(r, w, rows, hat_rows, KJ, first_lag) -> float:
 
 @njit(cache=True, nogil=True)
 def _misfit_moments_nb(r, Q, KJ, QJKJ, k0, w, absorbed):
-    """sum_k g_k a_k / sum_k a_k^2 (raw: not clamped at 0) over lags k0..w-1 (compiled: why, ~20 lags of a
-    few small NumPy reductions each were ~1 ms a frame)."""
+    """sum_k g_k a_k / sum_k a_k^2 (raw: not clamped at 0) over lags k0..w-1 (compiled: why,
+    ~20 lags of a few small NumPy reductions each were ~1 ms a frame)."""
     n, p = r.size, Q.shape[1]
     num, den = 0.0, 0.0
     for k in range(k0, w):
@@ -458,18 +459,11 @@ def length_covariance(
 
     ``isotropic``: the body is short because a stretch of it is missing or hidden (the
     frame's length check failed): the tip can then be off by up to ``|l|`` in a direction
-    nothing measures, so the same variance is added along every axis."""
-    # on Python floats: a frame's call is a few scalar operations, which NumPy's per-call
-    # overhead on 3-vectors would make ~10x dearer
-    u = np.asarray(axis_world, dtype=np.float64).tolist()
-    C = np.asarray(cov_world_m2, dtype=np.float64).tolist()
-    uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
-    s_a2 = sum(u[i] * C[i][j] * u[j] for i in range(3) for j in range(3)) / uu
-    extra = max(float(length_residual_m) ** 2 - 2.0 * s_a2, 0.0)
-    if isotropic:
-        return extra * np.eye(3)
-    k = extra / uu
-    return np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
+    nothing measures, so the same variance is added along every axis. A covariance without
+    variance along the axis cannot scale the estimate: nothing is added. The positive part of
+    :func:`length_nuisance`."""
+    n = length_nuisance(length_residual_m, axis_world, cov_world_m2, isotropic=isotropic)
+    return n.value * n.unit_m2 if n.value > 0.0 else np.zeros((3, 3))
 
 
 def jitter_excess_m(centerline_world: np.ndarray) -> float:
@@ -512,19 +506,23 @@ def length_nuisance(
     value ``l^2 / V - 1`` (``V = 2 s_a^2``, the variance ``l`` has without a missed error:
     chi2_1 - 1, null sd sqrt 2) and the unit ``V u u^T`` (``V I`` where ``isotropic``), so
     that ``max(value, 0) unit_m2`` is :func:`length_covariance`."""
-    # on Python floats, as length_covariance
+    # on Python floats: a frame's call is a few scalar operations, which NumPy's per-call
+    # overhead on 3-vectors would make ~10x dearer
     u = np.asarray(axis_world, dtype=np.float64).tolist()
     C = np.asarray(cov_world_m2, dtype=np.float64).tolist()
     uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
     V = 2.0 * sum(u[i] * C[i][j] * u[j] for i in range(3) for j in range(3)) / uu
     if not V > 0.0:
-        return Nuisance("length", float("nan"), _SQRT2, np.zeros((3, 3)))
+        return Nuisance("length", float("nan"), CHI2_1_NULL_SD, np.zeros((3, 3)))
     x = float(length_residual_m) ** 2 / V - 1.0
     if isotropic:
-        return Nuisance("length", x, _SQRT2, V * np.eye(3))
+        return Nuisance("length", x, CHI2_1_NULL_SD, V * np.eye(3))
     k = V / uu
     return Nuisance(
-        "length", x, _SQRT2, np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)])
+        "length",
+        x,
+        CHI2_1_NULL_SD,
+        np.array([[k * u[i] * u[j] for j in range(3)] for i in range(3)]),
     )
 
 
@@ -683,6 +681,7 @@ def _weighted_sum(base: np.ndarray, weights: Sequence[float], terms: Sequence[Nu
 
 
 __all__ = [
+    "CHI2_1_NULL_SD",
     "CHI2_3_95",
     "MISFIT_NULL_SD_PX2",
     "Nuisance",

@@ -38,12 +38,7 @@ from pipeline.segmentation.stats import grey_u8, mono
 from pipeline.tip import TipRefinement, outline_misfit_ratio, refine_tip
 from pipeline.tip_views import tip_from_images
 from pipeline.types import Catheter, Cloud, Frame, LinkFit, Silhouettes, VisionOutput
-from pipeline.uncertainty import (
-    NuisancePool,
-    jitter_excess_m,
-    length_covariance,
-    length_nuisance,
-)
+from pipeline.uncertainty import NuisancePool, jitter_excess_m, length_nuisance
 
 
 class StageTimer:
@@ -351,18 +346,7 @@ class VisionChain:
         final = fit if ref is None else ref.fit
         with timer("quality"):
             judged = self.assess(final, sil, () if ref is None else ref.reasons)
-        out = _output(
-            frame,
-            sil,
-            carved,
-            filtered,
-            final,
-            ref,
-            timer,
-            judged,
-            self._length_ref(),
-            self.config.quality,
-        )
+        out = self._output(frame, sil, carved, filtered, final, ref, timer, judged)
         if keep_images and sil is not None:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
             out = replace(out, previews=previews)
@@ -418,18 +402,7 @@ class VisionChain:
         if judged.quality != "ok":
             return None  # the full chain judges this frame
         self.log_images(frame, sil, log)
-        out = _output(
-            frame,
-            sil,
-            None,
-            None,
-            ref.fit,
-            ref,
-            timer,
-            judged,
-            self._length_ref(),
-            self.config.quality,
-        )
+        out = self._output(frame, sil, None, None, ref.fit, ref, timer, judged)
         out = replace(out, metrics={**out.metrics, "warm_start": 1.0})
         if keep_images:
             previews = {cam: (img, sil.masks[cam]) for cam, img in frame.images.items()}
@@ -540,6 +513,12 @@ class VisionChain:
             return 0.95 * seg.min_strong_dn
         sigma = min(max(sigma, SIGMA_FLOOR_DN), seg.max_noise_dn)
         return 0.95 * max(seg.k_strong * sigma / f, seg.min_strong_dn)
+
+    def _output(self, frame, sil, carved, filtered, fit, ref, timer, judged) -> VisionOutput:
+        return _output(
+            frame, sil, carved, filtered, fit, ref, timer, judged,
+            self._length_ref(), self.config.quality,
+        )  # fmt: skip
 
     def _remember(self, out: VisionOutput, sil, ref, judged: Assessment, *, full: bool) -> None:
         """Keep a good frame's shape and boxes for the next frame's warm start. Good: the
@@ -691,15 +670,15 @@ def dropped_output(frame: Frame, reason: str, timings_s: dict | None = None) -> 
 
 
 def _output(
-    frame, sil, carved, filtered, fit, ref, timer, judged: Assessment, length_ref=None,
-    quality_cfg: QualityConfig | None = None,
+    frame, sil, carved, filtered, fit, ref, timer, judged: Assessment, length_ref,
+    quality_cfg: QualityConfig,
 ) -> VisionOutput:  # fmt: skip
-    """The frame's output; with ``quality_cfg``, its quality checked against the tip's own
-    uncertainty as well (pipeline/quality.py ``with_uncertainty``)."""
+    """The frame's output, its quality checked against the tip's own uncertainty as well
+    (pipeline/quality.py ``with_uncertainty``)."""
     tip = None if ref is None else ref.tip
     cov, nuisance = _tip_cov_terms(tip, fit, judged, length_ref)
     cal = None if tip is None else tip.cov_calibration_world_m2
-    if cov is not None and quality_cfg is not None:
+    if cov is not None:
         # judged on the frame's own doubt: the rig's stated calibration uncertainty is the
         # same in every frame (a bias of the whole run, reported beside it), not this frame's
         judged = with_uncertainty(judged, cov if cal is None else cov - cal, quality_cfg)
@@ -707,7 +686,7 @@ def _output(
     if carved is not None:  # a warm-started frame has no cloud
         metrics |= {"n_carved": float(len(carved)), "n_filtered": float(len(filtered))}
     metrics.update({f"check_{k}": float(v) for k, v in judged.metrics.items()})
-    if cov is not None and cal is not None and quality_cfg is not None:
+    if cov is not None and cal is not None:
         metrics["check_tip_reach_rig_mm"] = 1e3 * tip_reach_m(cal)
     if sil is not None:
         metrics.update({f"quality_{k}": float(v) for k, v in sil.quality.items()})
@@ -781,9 +760,9 @@ def _tip_cov_terms(tip, fit: LinkFit, judged=None, length_ref=None) -> tuple:
     if length is None:
         return cov, terms
     residual_m, iso = length
-    u = tip.direction_world
-    terms += (length_nuisance(residual_m, u, cov, isotropic=iso),)
-    return cov + length_covariance(residual_m, u, cov, isotropic=iso), terms
+    n = length_nuisance(residual_m, tip.direction_world, cov, isotropic=iso)
+    # its positive part is length_covariance's term
+    return (cov + n.value * n.unit_m2 if n.value > 0.0 else cov), (*terms, n)
 
 
 def _length_residual(fit: LinkFit, judged, length_ref) -> tuple[float, bool] | None:
